@@ -137,6 +137,8 @@ __all__ = [
     "sample_step_function",
     "jit_available",
     "compute_metrics",
+    "error_levels",
+    "BAND_FLOOR_COUNTS",
     "resolve_friction",
     "DIVERGENCE_BOUNDS",
     "JIT_MIN_SAMPLES",
@@ -159,6 +161,9 @@ _IDX = {n: i for i, n in enumerate(PARAM_NAMES)}
 #: :func:`simulate_batch` JIT-compiles by default when a group of runs has at
 #: least this many samples (40 runs of 20 s: the compile time is then repaid).
 JIT_MIN_SAMPLES = 80_000
+
+#: Smallest settling band, in encoder counts (:func:`compute_metrics`).
+BAND_FLOOR_COUNTS = 1.5
 
 #: A run counts as diverged at the first sample where a state is not finite or
 #: exceeds these bounds (|angle| in rad, |speed| in rad/s, |current| in A).
@@ -415,6 +420,10 @@ class Metrics:
     diverged : bool
     diverged_at : float or None
         Time of divergence (s): a state not finite or beyond :data:`DIVERGENCE_BOUNDS`.
+    max_level : float
+        Tracking law: ``max e^T P e`` along the run (:func:`error_levels`;
+        at most 1 while the run stays in the certified ellipsoid ``E``);
+        None for the set-point law.
     """
 
     step: float
@@ -427,6 +436,7 @@ class Metrics:
     ise: float
     diverged: bool
     diverged_at: float | None
+    max_level: float | None = None
 
     def to_dict(self) -> dict:
         """JSON-safe (``inf``/``nan`` become ``null``)."""
@@ -450,7 +460,7 @@ def _divergence_index(x: np.ndarray) -> int | None:
 
 def compute_metrics(t: np.ndarray, theta_d: np.ndarray, x: np.ndarray, V: np.ndarray,
                     V_ctrl: np.ndarray, ia_peak: np.ndarray, step_time: float = 0.0,
-                    band: float = 0.02, window: float = 1.0) -> Metrics:
+                    band: float = 0.02, window: float = 1.0, band_floor: float = 0.0) -> Metrics:
     """Metrics of one run (see :class:`Metrics`).
 
     Parameters
@@ -469,6 +479,13 @@ def compute_metrics(t: np.ndarray, theta_d: np.ndarray, x: np.ndarray, V: np.nda
         Settling band relative to the step (0.02: 2 %).
     window : float
         Steady-state window at the end (s).
+    band_floor : float
+        Smallest settling band (rad): the band is ``max(band |step|,
+        band_floor)``. The simulations pass :data:`BAND_FLOOR_COUNTS` encoder
+        counts: a quantised loop may hold a limit cycle of +-1 count around
+        its target, which leaves the true angle within 1.5 counts, so a band
+        narrower than that (2 % of a step below about 6.6 deg on a 4096-count
+        encoder) would judge the encoder, not the law.
     """
     n = len(t) - 1
     div = _divergence_index(x)
@@ -489,7 +506,7 @@ def compute_metrics(t: np.ndarray, theta_d: np.ndarray, x: np.ndarray, V: np.nda
         settle = math.nan
         over = math.nan
     else:
-        tol = band * abs(step)
+        tol = max(band * abs(step), band_floor)
         out = np.flatnonzero(np.abs(e[k0:]) > tol)
         if out.size == 0:
             settle = 0.0
@@ -502,6 +519,38 @@ def compute_metrics(t: np.ndarray, theta_d: np.ndarray, x: np.ndarray, V: np.nda
     last = t >= t[-1] - window - 1e-12
     sse = float(np.mean(e[last]))
     return Metrics(step, settle, over, sse, peak_V, peak_Vc, peak_i, ise, False, None)
+
+
+def error_levels(gains: Mapping, x: np.ndarray, ref: np.ndarray) -> np.ndarray | None:
+    """``e^T P e`` at every sample of a tracking-law run; None for the set-point law.
+
+    ``e = (theta1 - theta1_ref, dtheta1 - dtheta1_ref, theta2 - theta2_ref,
+    dtheta2 - dtheta2_ref, int_e)``: the true plant state against the law's
+    reference (``int_e`` the law's integrator), and ``P`` the certified
+    ellipsoid ``E = {e^T P e <= 1}`` of the payload band the law used at
+    that sample (the reference's ``band`` output).
+
+    Parameters
+    ----------
+    gains : mapping
+        The gain document.
+    x : ndarray (n+1, 6) or (n, 6)
+        Plant states at the sample times (the first ``n`` are used).
+    ref : ndarray (n, len(REF_OUTPUTS))
+        The law's reference outputs.
+    """
+    if law_kind(gains) != "tracking":
+        return None
+    col = {name: i for i, name in enumerate(REF_OUTPUTS)}
+    n = ref.shape[0]
+    xs = x[:n]
+    e = np.column_stack([xs[:, 0] - ref[:, col["theta1_ref"]], xs[:, 1] - ref[:, col["dtheta1_ref"]],
+                         xs[:, 2] - ref[:, col["theta2_ref"]], xs[:, 3] - ref[:, col["dtheta2_ref"]],
+                         ref[:, col["int_e"]]])
+    Ps = np.array([np.asarray(b["certificate"]["P"], dtype=float) for b in gains["bands"]])
+    with np.errstate(invalid="ignore"):
+        band = np.clip(np.nan_to_num(np.rint(ref[:, col["band"]]), nan=0.0), 0, len(Ps) - 1).astype(int)
+        return np.einsum("ij,ijk,ik->i", e, Ps[band], e)
 
 
 # ---------------------------------------------------------------------------
@@ -1294,11 +1343,17 @@ def _result(prep: _Prepared, scenario: Scenario, X: np.ndarray, Y: np.ndarray, m
     V, Vc, ipk = Y[0], Y[1], Y[2]
     h = Y[3:-nr].T
     ref = Y[-nr:].T
-    m = compute_metrics(prep.t, prep.theta_d, x, V, Vc, ipk, prep.step_time)
+    floor = BAND_FLOOR_COUNTS * 2.0 * math.pi / prep.counts if prep.counts > 0 else 0.0
+    m = compute_metrics(prep.t, prep.theta_d, x, V, Vc, ipk, prep.step_time, band_floor=floor)
+    levels = error_levels(prep.gains, x, ref)
+    if levels is not None:
+        with np.errstate(invalid="ignore"):
+            m = replace(m, max_level=float(np.max(levels)) if levels.size and np.all(np.isfinite(levels))
+                        else math.inf)
     info = {"law": law_kind(prep.gains), "friction": prep.friction, "substeps": prep.substeps,
             "dither": prep.dither, "declared_payload": float(lab[0]),
             "delay": prep.delay, "encoder_counts": prep.counts,
-            "sample_time": prep.sample_time, "p": p}
+            "sample_time": prep.sample_time, "p": p, "levels": levels, "band_floor": floor}
     if step is not None:
         info["step"] = step.to_dict()
     return SimResult(prep.t, prep.theta_d, x, V, Vc, h, ref, ipk, prep.labels, scenario, m, method, info)
