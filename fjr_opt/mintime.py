@@ -13,6 +13,18 @@ by multiple shooting: N intervals of length T/N with piecewise-constant
 voltage, each integrated by RK4 substeps. The result is the fastest any
 controller can make the step under the same limits — the yardstick for the
 certified design's settling time.
+
+A stiff armature (``L/R`` shorter than the RK4 substep, as on a small servo:
+0.18 mH / 2.6 ohm = 69 us) would make that RK4 unstable, and a substep short
+enough for it would make the NLP hundreds of times larger. There the armature
+is taken as quasi-static (``armature="auto"``): ``i_a = (V - K_b dtheta2) / R``
+drives the full model's mechanics (its saturating motor torque included) on
+the 4 mechanical states, with the same current bound on that ``i_a``. The
+full model's current lags each step of the piecewise-constant voltage by a
+few ``L/R``, so the quasi-static ``T`` is a little shorter: on the Quanser
+servo (``models/quanser_rotflex.toml``), 45 deg with N = 40 intervals, 0.2685 s
+against 0.2706 s on the full model with 80 RK4 substeps per interval
+(0.8 %, about one ``L/R`` per interval; ``tests/test_verify_tracking.py``).
 """
 
 from __future__ import annotations
@@ -24,7 +36,7 @@ import numpy as np
 
 from .errors import ModelError
 from .params import Params
-from .plant import PlantOptions, equilibrium, full_model, param_vector, rk4
+from .plant import PlantOptions, equilibrium, full_model, param_dict, param_vector, rk4
 
 __all__ = ["MinTimeResult", "min_time_step"]
 
@@ -46,6 +58,10 @@ class MinTimeResult:
     status : str
         IPOPT's return status.
     iterations : int
+    armature : str
+        ``"full"`` (the 6-state model) or ``"quasi-static"`` (module
+        docstring; ``x``'s ``i_a`` column is then the quasi-static current of
+        the interval that starts at each node, and ``int_e`` is 0).
     """
 
     theta_d: float
@@ -55,6 +71,7 @@ class MinTimeResult:
     V: np.ndarray
     status: str
     iterations: int
+    armature: str = "full"
 
 
 def _rk4(f, x, u, td, p, h, n):
@@ -73,6 +90,7 @@ def min_time_step(
     v_max: float | None = None,
     i_max: float | None = None,
     T_guess: float = 1.5,
+    armature: str = "auto",
 ) -> MinTimeResult:
     """Minimum-time rest-to-rest step from ``theta_0`` to ``theta_d`` (rad).
 
@@ -90,24 +108,42 @@ def min_time_step(
         Friction set of the smooth model.
     v_max, i_max : float, optional
         Limits (default: the drive's voltage limit and the motor's i_max).
+    T_guess : float
+        Initial guess of ``T`` (s).
+    armature : {"auto", "full", "quasi-static"}
+        The armature's model (module docstring); ``"auto"`` takes the
+        quasi-static one when ``L/R`` is shorter than the RK4 substep at
+        ``T_guess``.
 
     Raises
     ------
     ModelError
         If IPOPT does not find a feasible minimum-time trajectory.
     """
+    if armature not in ("auto", "full", "quasi-static"):
+        raise ModelError(f"armature: expected 'auto', 'full' or 'quasi-static', got {armature!r}")
     p = param_vector(params, friction, payload=payload)
+    P = param_dict(p)
     v_max = params.motor.voltage_limit.nominal if v_max is None else v_max
     i_max = params.motor.current_max.nominal if i_max is None else i_max
+    if armature == "auto":
+        armature = "quasi-static" if P["L"] / P["R"] < T_guess / N / substeps else "full"
     x0 = equilibrium(p, theta_0).x
     xf = equilibrium(p, theta_d).x
-    f = full_model(PlantOptions())
+    nx = 6 if armature == "full" else 4
     # one shooting interval as a Function of (x, V, T)
-    xs, us, Ts = ca.MX.sym("x", 6), ca.MX.sym("V"), ca.MX.sym("T")
-    step = ca.Function("interval", [xs, us, Ts],
-                       [_rk4(f, xs, us, theta_d, p, Ts / N / substeps, substeps)])
+    xs, us, Ts = ca.MX.sym("x", nx), ca.MX.sym("V"), ca.MX.sym("T")
+    f = full_model(PlantOptions())
+    if armature == "full":
+        end = _rk4(f, xs, us, theta_d, p, Ts / N / substeps, substeps)
+    else:
+        def mech(z):  # the full model's mechanics driven by the quasi-static current
+            return f(ca.vertcat(z, (us - P["K_b"] * z[3]) / P["R"], 0), us, theta_d, 0, p)[:4]
+
+        end = rk4(mech, xs, Ts / N / substeps, substeps)
+    step = ca.Function("interval", [xs, us, Ts], [end])
     opti = ca.Opti()
-    X = opti.variable(6, N + 1)
+    X = opti.variable(nx, N + 1)
     U = opti.variable(1, N)
     T = opti.variable()
     opti.minimize(T)
@@ -115,14 +151,21 @@ def min_time_step(
     opti.subject_to(T <= 20.0)
     F = step.map(N)
     opti.subject_to(X[:, 1:] == F(X[:, :-1], U, T))
-    opti.subject_to(X[:5, 0] == x0[:5])
-    opti.subject_to(X[5, 0] == 0)
-    opti.subject_to(X[:5, N] == xf[:5])          # int_e is free
+    if armature == "full":
+        opti.subject_to(X[:5, 0] == x0[:5])
+        opti.subject_to(X[5, 0] == 0)
+        opti.subject_to(X[:5, N] == xf[:5])          # int_e is free
+        opti.subject_to(opti.bounded(-i_max, X[4, :], i_max))
+    else:
+        opti.subject_to(X[:, 0] == x0[:4])
+        opti.subject_to(X[:, N] == xf[:4])
+        # the quasi-static current at both ends of every interval
+        for k in (slice(0, N), slice(1, N + 1)):
+            opti.subject_to(opti.bounded(-i_max, (U - P["K_b"] * X[3, k]) / P["R"], i_max))
     opti.subject_to(opti.bounded(-v_max, U, v_max))
-    opti.subject_to(opti.bounded(-i_max, X[4, :], i_max))
     opti.set_initial(T, T_guess)
     s = np.linspace(0, 1, N + 1)
-    opti.set_initial(X, np.outer(x0, 1 - s) + np.outer(xf, s))
+    opti.set_initial(X, np.outer(x0[:nx], 1 - s) + np.outer(xf[:nx], s))
     opti.set_initial(U, np.sign(theta_d - theta_0) * v_max * 0.5)
     opti.solver("ipopt", {"print_time": False},
                 {"print_level": 0, "max_iter": 3000, "tol": 1e-8, "sb": "yes"})
@@ -135,12 +178,18 @@ def min_time_step(
         ) from None
     st = sol.stats()
     Tv = float(sol.value(T))
+    x = np.array(sol.value(X)).T
+    Vs = np.atleast_1d(np.array(sol.value(U))).ravel()
+    if armature != "full":
+        ia = (np.append(Vs, Vs[-1]) - P["K_b"] * x[:, 3]) / P["R"]
+        x = np.column_stack([x, ia, np.zeros(N + 1)])
     return MinTimeResult(
         theta_d=float(theta_d),
         T=Tv,
         t=np.linspace(0, Tv, N + 1),
-        x=np.array(sol.value(X)).T,
-        V=np.atleast_1d(np.array(sol.value(U))).ravel(),
+        x=x,
+        V=Vs,
         status=str(st.get("return_status")),
         iterations=int(st.get("iter_count", -1)),
+        armature=armature,
     )
