@@ -152,6 +152,32 @@ def _deg_list(x: str):
     return _number_list(x, _deg, "angles in degrees", "-45,45")
 
 
+def _move_list(x: str):
+    """``FROM:TO,...`` in degrees -> ((from, to), ...) in rad."""
+    def move(v: str):
+        parts = v.split(":")
+        if len(parts) != 2:
+            raise argparse.ArgumentTypeError(v)
+        a, b = (_deg(p) for p in parts)
+        if a == b:
+            raise argparse.ArgumentTypeError(v)
+        return (a, b)
+
+    items = [v for v in x.split(",")]
+    if not x.strip() or any(not v.strip() for v in items):
+        raise argparse.ArgumentTypeError(f"expected moves FROM:TO in degrees separated by commas "
+                                         f"(e.g. 0:150,150:-150), got {x!r}")
+    out = []
+    for v in items:
+        try:
+            out.append(move(v.strip()))
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(f"expected moves FROM:TO in degrees separated by commas "
+                                             f"(e.g. 0:150,150:-150), got {x!r}: {v.strip()!r} is not two "
+                                             "different finite angles") from None
+    return tuple(out)
+
+
 def _float_list(x: str):
     return _number_list(x, _float, "numbers", "0.1,0.5")
 
@@ -445,7 +471,7 @@ def _cmd_simulate(args) -> int:
 
 def _cmd_verify(args) -> int:
     from ._io import atomic_write_many
-    from .controller import load_gains
+    from .controller import law_kind, load_gains
     from .verify import VerifySpec, find_model_file, verify
 
     _check_outputs([args.json], [args.gains, args.model], args.force)
@@ -455,7 +481,18 @@ def _cmd_verify(args) -> int:
     gains = load_gains(args.gains)
     kw = _truth_kwargs(args)
     outside = ()
-    if args.setpoints is not None:
+    tracking = law_kind(gains) == "tracking"
+    if tracking:
+        given = [m for s in (args.setpoints or ()) for m in ((0.0, s), (s, 0.0)) if s != 0.0]
+        given += list(args.moves or ())
+        if given:
+            kw["moves"] = tuple(given)
+    elif args.moves is not None:
+        from .errors import SimulationError
+
+        raise SimulationError(f"--moves: {args.gains} holds the set-point law, which steps from rest at 0; "
+                              "give --setpoints")
+    elif args.setpoints is not None:
         kw["setpoints"] = args.setpoints
     else:
         from .verify import default_setpoints
@@ -469,14 +506,19 @@ def _cmd_verify(args) -> int:
         check_certificate=not args.skip_certificate, threads=args.threads,
         jit=False if args.no_jit else None, progress=args.progress, include_nominal=not args.no_nominal,
         workers=args.workers, scheduler=args.scheduler, scheduler_timeout=args.scheduler_timeout,
-        runs_per_task=args.runs_per_task, **kw,
+        runs_per_task=args.runs_per_task, random_moves=args.random_moves, settling_ratio=args.settling_ratio,
+        **kw,
     )
     params, model_file = find_model_file(gains, args.gains, args.model)
     figures = []
     if args.plots is not None:
         from .plots import report_figure_names
+        from .verify import default_moves
 
-        figures = [Path(args.plots) / n for n in report_figure_names(spec.setpoints, spec.dither)]
+        moves = None
+        if tracking:
+            moves = spec.moves if spec.moves is not None else default_moves(gains, spec.random_moves, spec.seed)
+        figures = [Path(args.plots) / n for n in report_figure_names(spec.setpoints, spec.dither, moves)]
     _check_outputs([args.json, *figures], [args.gains, args.model, model_file], args.force)
     if outside:
         steps = " and ".join(f"{math.degrees(v):g}" for v in outside)
@@ -558,17 +600,29 @@ def _register_simulate_verify(sub) -> None:
                          "their records would not fit in half the available memory")
     sp.add_argument("--seed", type=_nonneg_int, default=0, metavar="S", help="sampler seed, >= 0 (default 0)")
     sp.add_argument("--setpoints", type=_deg_list, default=None, metavar="DEG,...",
-                    help="steps from rest, e.g. -45,45 (default: those of the paper's 45, 120 and 150 that "
-                         "lie in the gain file's certified setpoint range; if none does, the end of the range "
-                         "farthest from 0)")
+                    help="set-point law: steps from rest at 0, e.g. -45,45 (default: those of the paper's 45, "
+                         "120 and 150 that lie in the gain file's certified setpoint range; if none does, the end "
+                         "of the range farthest from 0); tracking law: moves from rest at 0 to each and back")
+    sp.add_argument("--moves", type=_move_list, default=None, metavar="FROM:TO,...",
+                    help="tracking law: moves from rest at FROM to TO (deg), e.g. 0:150,150:-150,30:33 (default: "
+                         "the gain file's own moves, rest at 0 to +-45, +-120, +-150 deg and back as far as its "
+                         "range reaches, plus --random-moves random pairs)")
+    sp.add_argument("--random-moves", type=_nonneg_int, default=4, metavar="N",
+                    help="tracking law: random setpoint pairs in the range added to the default moves, the first "
+                         "half small steps of 1 to 10 deg (default 4; seeded by --seed)")
+    sp.add_argument("--settling-ratio", type=_pos_float, default=2.0, metavar="X",
+                    help="tracking law: a run passes when it settles within X times its move's minimum time "
+                         "T_min (computed on the nominal plant; default 2)")
     sp.add_argument("--dither-runs", default="on,off", choices=("on,off", "on", "off", "off,on"),
                     metavar="on,off|on|off", help="vibration signal settings to run (default on,off)")
-    sp.add_argument("--duration", type=_pos_float, default=20.0, metavar="S",
-                    help="simulated time per run (default 20 s)")
+    sp.add_argument("--duration", type=_pos_float, default=None, metavar="S",
+                    help="simulated time per run (default 20 s for the set-point law; for the tracking law each "
+                         "move's: settling-ratio x T_min + 3 s after its target is sent, and at least 8 / the least certified "
+                         "decay rate + 1 s)")
     sp.add_argument("--max-settling", type=_nonneg_float, default=15.0, metavar="S",
-                    help="2 %% settling bound (default 15 s)")
-    sp.add_argument("--max-overshoot", type=_nonneg_float, default=5.0, metavar="PCT",
-                    help="overshoot bound (default 5 %%)")
+                    help="set-point law: 2 %% settling bound (default 15 s)")
+    sp.add_argument("--max-overshoot", type=_nonneg_float, default=None, metavar="PCT",
+                    help="overshoot bound (default 2 %% for a tracking gain file, 5 %% for a set-point one)")
     sp.add_argument("--max-sse", type=_nonneg_float, default=0.1, metavar="DEG",
                     help="steady-state error bound, mean over the last second (default 0.1 deg)")
     sp.add_argument("--max-current", type=_pos_float, default=None, metavar="A",

@@ -214,7 +214,7 @@ def run_task(task: Mapping) -> dict:
         ``{group index: {"runs", "theta1_lo", "theta1_hi", "V_lo", "V_hi",
         "ia_lo", "ia_hi"}}`` (pointwise min/max over the task's runs of the
         group); ``first``: ``{run index: {"t", "theta1", "V", "ia", "h",
-        "ref", "rule_labels"}}`` (``ref`` the law's reference,
+        "ref", "levels", "rule_labels"}}`` (``ref`` the law's reference,
         :data:`fjr_opt.controller.REF_OUTPUTS` columns); ``jit``: JIT flags
         per group; ``pid``.
     """
@@ -236,11 +236,13 @@ def run_task(task: Mapping) -> dict:
                     "theta1_lo": np.fmin.reduce(th, axis=0), "theta1_hi": np.fmax.reduce(th, axis=0),
                     "V_lo": np.fmin.reduce(V, axis=0), "V_hi": np.fmax.reduce(V, axis=0),
                     "ia_lo": np.fmin.reduce(ia, axis=0), "ia_hi": np.fmax.reduce(ia, axis=0)}
+        if res and res[0].info.get("levels") is not None:
+            envs[gi]["level_hi"] = np.fmax.reduce(np.array([x.info["levels"] for x in res]), axis=0)
         for (r, _), x in zip(items, res):
             metrics.append([r, x.metrics])
             if r in first_set:
                 first[r] = {"t": x.t, "theta1": x["theta1"], "V": x.V, "ia": x["i_a"], "h": x.h,
-                            "ref": x.ref, "rule_labels": tuple(x.rule_labels)}
+                            "ref": x.ref, "levels": x.info.get("levels"), "rule_labels": tuple(x.rule_labels)}
     metrics.sort(key=lambda m: m[0])
     return {"index": task["index"], "metrics": metrics, "envelopes": envs, "first": first,
             "jit": {gi: g["jit"] for gi, g in task["groups"].items()}, "pid": os.getpid()}
@@ -257,6 +259,8 @@ def merge_envelopes(parts: Sequence[Mapping]) -> dict:
         for k in ("theta1", "V", "ia"):
             out[f"{k}_lo"] = np.fmin(out[f"{k}_lo"], p[f"{k}_lo"])
             out[f"{k}_hi"] = np.fmax(out[f"{k}_hi"], p[f"{k}_hi"])
+        if "level_hi" in out:
+            out["level_hi"] = np.fmax(out["level_hi"], p["level_hi"])
     return out
 
 

@@ -115,18 +115,29 @@ def plot_envelope(env, path) -> Path:
 
 
 def _render_envelope(env, fmt: str = "png") -> bytes:
-    fig, ax = _figure(3)
+    tracking = getattr(env, "start", None) is not None
+    fig, ax = _figure(4 if tracking else 3)
     t = env.t
     tk = t[:-1]
     sp = math.degrees(env.setpoint)
-    ax[0].axhline(sp, color="k", ls="--", lw=1, label="theta_d")
+    step = sp - (math.degrees(env.start) if tracking else 0.0)
+    ax[0].axhline(sp, color="k", ls="--", lw=1, label="target")
+    if tracking:
+        ax[0].step(tk, np.degrees(env.theta1_ref_nom), where="post", color="k", lw=0.8, label="reference")
     ax[0].fill_between(t, np.degrees(env.theta1_lo), np.degrees(env.theta1_hi), alpha=0.3,
                        label=f"envelope ({env.runs} runs)")
     ax[0].plot(t, np.degrees(env.theta1_nom), lw=1.2, label="first run (nominal)")
-    ax[0].axhspan(sp - 0.02 * abs(sp), sp + 0.02 * abs(sp), color="g", alpha=0.1, label="2 % band")
+    ax[0].axhspan(sp - 0.02 * abs(step), sp + 0.02 * abs(step), color="g", alpha=0.1, label="2 % band")
     ax[0].set_ylabel("theta1 [deg]")
-    ax[0].legend(loc="lower right", fontsize=8)
-    ax[0].set_title(f"step to {sp:g} deg, vibration signal {'on' if env.dither else 'off'}", fontsize=9)
+    ax[0].legend(loc="best", fontsize=8)
+    what = (f"move {math.degrees(env.start):.4g} -> {sp:.4g} deg" if tracking else f"step to {sp:g} deg")
+    ax[0].set_title(f"{what}, vibration signal {'on' if env.dither else 'off'}", fontsize=9)
+    if tracking:
+        ax[3].semilogy(tk, np.maximum(env.level_hi, 1e-6), lw=0.8, alpha=0.6, label="max over the runs")
+        ax[3].semilogy(tk, np.maximum(env.level_nom, 1e-6), lw=1.2, label="first run (nominal)")
+        ax[3].axhline(1.0, color="r", ls="--", lw=1, label="boundary of E")
+        ax[3].set_ylabel("e'Pe")
+        ax[3].legend(loc="best", fontsize=8)
     ax[1].fill_between(tk, env.V_lo, env.V_hi, alpha=0.3, step="post")
     ax[1].step(tk, env.V_nom, where="post", lw=0.8)
     ax[1].set_ylabel("V [V]")
@@ -151,27 +162,32 @@ def _render_memberships(env, fmt: str = "png") -> bytes:
     ax[0].set_ylabel("h_i")
     ax[0].set_xlabel("t [s]")
     ax[0].legend(loc="upper right", fontsize=7, ncol=2)
-    ax[0].set_title(f"memberships, step to {math.degrees(env.setpoint):g} deg, "
+    what = (f"step to {math.degrees(env.setpoint):g} deg" if getattr(env, "start", None) is None
+            else f"move {math.degrees(env.start):.4g} -> {math.degrees(env.setpoint):.4g} deg")
+    ax[0].set_title(f"memberships, {what}, "
                     f"vibration {'on' if env.dither else 'off'} (nominal run)", fontsize=9)
     return _render(fig, fmt)
 
 
-def _group_tag(setpoint: float, dither: bool) -> str:
-    return f"{math.degrees(setpoint):g}deg_{'dither' if dither else 'nodither'}".replace("-", "m")
+def _group_tag(setpoint: float, dither: bool, start: float | None = None) -> str:
+    where = (f"{math.degrees(setpoint):g}deg" if start is None
+             else f"{math.degrees(start):.4g}to{math.degrees(setpoint):.4g}deg")
+    return f"{where}_{'dither' if dither else 'nodither'}".replace("-", "m")
 
 
-def report_figure_names(setpoints, dither) -> list[str]:
+def report_figure_names(setpoints, dither, moves=None) -> list[str]:
     """The file names :func:`plot_report` writes for these setpoints (rad) and dither settings.
 
     Two per (setpoint, dither) group, in the order of the report's groups
     (dither settings outer, setpoints inner): ``response_<tag>.png`` and
     ``memberships_<tag>.png``, with ``<tag>`` e.g. ``45deg_dither`` or
-    ``m45deg_nodither``.
+    ``m45deg_nodither``. A tracking report gives its ``moves``
+    (``(from, to)`` pairs, rad) instead: tags such as ``0to45deg_dither``.
     """
     out = []
     for d in dither:
-        for sp in setpoints:
-            tag = _group_tag(sp, bool(d))
+        for sp in (moves if moves is not None else setpoints):
+            tag = _group_tag(sp[1], bool(d), sp[0]) if moves is not None else _group_tag(sp, bool(d))
             out += [f"response_{tag}.png", f"memberships_{tag}.png"]
     return out
 
@@ -180,7 +196,7 @@ def render_report(report) -> dict[str, bytes]:
     """The PNG figures of a verification report, ``{file name: content}`` (see :func:`report_figure_names`)."""
     files: dict[str, bytes] = {}
     for env in report.envelopes:
-        tag = _group_tag(env.setpoint, env.dither)
+        tag = _group_tag(env.setpoint, env.dither, getattr(env, "start", None))
         files[f"response_{tag}.png"] = _render_envelope(env)
         files[f"memberships_{tag}.png"] = _render_memberships(env)
     return files

@@ -13,7 +13,7 @@
    150°); × the vibration signal on and off. Every run is the sampled lab
    loop of :mod:`fjr_opt.simulate` from rest hanging down.
 
-Pass criteria of one run (defaults, each changeable):
+Pass criteria of one run of the set-point law (defaults, each changeable):
 
 ``max_settling_time`` = 15 s
     2 % settling within 15 s of a 20 s run. The paper's experiment settled
@@ -32,6 +32,30 @@ Pass criteria of one run (defaults, each changeable):
     ``i_max`` = 4 A, Table 2).
 not diverged
     No state non-finite or beyond :data:`fjr_opt.simulate.DIVERGENCE_BOUNDS`.
+
+A tracking gain file (DESIGN §8) is verified on **moves** instead of steps
+from rest at 0: by default the file's own (rest at 0 to the paper's 45, 120
+and 150 deg of both signs, and back, as far as its range reaches) plus
+``random_moves`` seeded random setpoint pairs, half of them small steps
+(:func:`default_moves`); a move from another start first goes there from 0.
+Every sample declares its payload to the law, as a lab declares what it
+mounted. Its criteria (DESIGN §8):
+
+``settling_ratio`` = 2
+    2 % settling within 2 ``T_min`` of the move, ``T_min`` its minimum time on
+    the nominal plant (:func:`min_times`, :func:`fjr_opt.mintime.min_time_step`).
+``max_overshoot`` = 2 %
+``max_steady_state_error`` = 0.1 deg, ``max_current`` as above.
+``max_level`` = 1
+    ``max e^T P e`` of the nominal run (:func:`fjr_opt.simulate.error_levels`):
+    it never leaves the certified ellipsoid ``E``. The tolerance samples'
+    ``e^T P e`` is reported, not judged: their feed-forward mismatch is a
+    disturbance the certificate does not bound.
+
+A small step is judged with a settling band and an overshoot allowance of
+at least 1.5 encoder counts (:data:`fjr_opt.simulate.BAND_FLOOR_COUNTS`). A
+separate row mounts each end of the payload range while the nominal payload
+is declared (the undeclared payload): reported, not part of the verdict.
 
 Numerics. A simulator must never present its own numerical failure as a
 control failure. The RK4 substep count of each (setpoint, dither) group is
@@ -68,16 +92,21 @@ import numpy as np
 
 from ._io import atomic_write
 from .certificate import check_document
-from .controller import check_setpoint, load_gains, setpoint_range
+from .controller import check_setpoint, law_kind, load_gains, setpoint_range
 from .errors import FjrError, GainFileError, NumericalError, ParameterError, SimulationError
 from .gainfile import validate_law
 from .params import Params, load_params, params_from_text
 from .plant import PARAM_NAMES
-from .simulate import Metrics, Scenario, available_memory, crosscheck, format_bytes, resolve_friction, step_for
+from .simulate import BAND_FLOOR_COUNTS, Metrics, Scenario, available_memory, crosscheck, format_bytes, resolve_friction, step_for
 
 __all__ = [
     "PAPER_SETPOINTS",
     "default_setpoints",
+    "default_moves",
+    "move_scenario",
+    "min_times",
+    "TRACKING_MAX_OVERSHOOT",
+    "SETPOINT_MAX_OVERSHOOT",
     "VerifySpec",
     "RunRecord",
     "Envelope",
@@ -92,6 +121,20 @@ __all__ = [
     "available_memory",
     "Progress",
 ]
+
+#: Overshoot bounds (%) of the two laws' verification (DESIGN §8 for the tracking law).
+TRACKING_MAX_OVERSHOOT = 2.0
+SETPOINT_MAX_OVERSHOOT = 5.0
+#: Random verification moves: the first half are small steps of this size range (rad).
+SMALL_MOVE = (math.radians(1.0), math.radians(10.0))
+#: A tracking run lasts at least ``settling_ratio * T_min + MOVE_MARGIN`` s after its last
+#: target is sent (the settling bound, then 2 s more and the 1 s steady-state window) and at least
+#: ``STEADY_DECAYS / alpha + 1`` s (``alpha`` the design's least certified decay rate): the steady
+#: state is judged where the certified decay has taken ``exp(-STEADY_DECAYS)`` off the error, not
+#: while a slow mode is still on its way (on the paper's robot a tolerance sample at 150 deg is
+#: still 0.28 deg off 7 s after its target and 0.02 deg after 14 s).
+MOVE_MARGIN = 3.0
+STEADY_DECAYS = 8.0
 
 #: The paper's test steps (Figs 10-12), rad.
 PAPER_SETPOINTS: tuple[float, ...] = (math.radians(45.0), math.radians(120.0), math.radians(150.0))
@@ -113,6 +156,95 @@ def default_setpoints(gainfile_or_dict) -> tuple[tuple[float, ...], tuple[float,
     if not inside:
         inside = (hi if abs(hi) >= abs(lo) else lo,)
     return inside, outside
+
+def default_moves(gains: Mapping, random_moves: int = 4, seed: int = 0) -> tuple[tuple[float, float], ...]:
+    """A tracking gain file's default verification moves (rad): its own, then random pairs.
+
+    The gain file's ``tracking.moves`` (rest at 0 to the paper's 45, 120 and
+    150 deg of both signs, and back, as far as the certified range reaches;
+    written by :func:`fjr_opt.synthesis.tracking.verification_moves`), then
+    ``random_moves`` setpoint pairs drawn uniformly in the range by a
+    generator seeded with ``seed``: the first half small steps (a random
+    start, a step of 1 to 10 deg in a random direction that stays in the
+    range), the rest two independent setpoints.
+    """
+    lo, hi = setpoint_range(gains)
+    moves = [tuple(float(v) for v in m) for m in gains["tracking"]["moves"]]
+    rng = np.random.default_rng([int(seed), 0x6D6F7665])  # "move": independent of the parameter sampler
+    n_small = (random_moves + 1) // 2
+    for k in range(random_moves):
+        while True:
+            a = float(rng.uniform(lo, hi))
+            if k < n_small:
+                b = a + float(rng.choice((-1.0, 1.0)) * rng.uniform(*SMALL_MOVE))
+            else:
+                b = float(rng.uniform(lo, hi))
+            if lo <= b <= hi and abs(b - a) >= SMALL_MOVE[0]:
+                break
+        moves.append((a, b))
+    return tuple(moves)
+
+
+_MIN_TIMES: dict = {}
+
+
+def min_times(params: Params, moves, *, progress: Callable[[str], None] | None = None) -> dict:
+    """Minimum time ``T_min`` (s) of each rest-to-rest move on the nominal plant.
+
+    :func:`fjr_opt.mintime.min_time_step` under the drive's voltage limit and
+    the motor's ``i_max``, nominal parameters and payload, the friction set
+    without the vibration signal; cached per parameter file and move.
+
+    Returns
+    -------
+    dict
+        ``{(from, to): T_min}``.
+
+    Raises
+    ------
+    SimulationError
+        IPOPT finds no minimum-time move (the message names it).
+    """
+    from .errors import ModelError
+    from .mintime import min_time_step
+
+    out = {}
+    for a, b in moves:
+        key = (params.sha256, round(a, 12), round(b, 12))
+        if key not in _MIN_TIMES:
+            if progress is not None:
+                progress(f"T_min {math.degrees(a):+.1f} -> {math.degrees(b):+.1f} deg")
+            try:
+                _MIN_TIMES[key] = float(min_time_step(params, b, theta_0=a).T)
+            except ModelError as exc:
+                raise SimulationError(f"the minimum time of the move {math.degrees(a):g} -> {math.degrees(b):g} "
+                                      f"deg, the yardstick of its settling bound, could not be computed: {exc}; "
+                                      "give --moves without it") from None
+        out[(a, b)] = _MIN_TIMES[key]
+    return out
+
+
+def move_scenario(spec: VerifySpec, move: tuple[float, float], t_min: float, t_min_first: float | None,
+                  dither: bool, decay_rate: float = math.inf) -> Scenario:
+    """The run of one tracking move: rest at ``move[0]``, then the target ``move[1]``.
+
+    From rest at 0 the target is sent at ``t = 0``. From another start, the
+    law first moves from rest at 0 to the start, the target follows after
+    ``settling_ratio * t_min_first + MOVE_MARGIN`` s (``t_min_first`` the
+    first move's ``T_min``), and the metrics are of the last move. The run
+    ends ``max(settling_ratio * t_min + MOVE_MARGIN, STEADY_DECAYS /
+    decay_rate + 1)`` s after the target is sent (``decay_rate`` the design's
+    least certified one), or at ``spec.duration`` when that is given.
+    """
+    a, b = move
+    tail = max(spec.settling_ratio * t_min + MOVE_MARGIN, STEADY_DECAYS / decay_rate + 1.0)
+    if a == 0.0:
+        prof, t1 = b, 0.0
+    else:
+        t1 = spec.settling_ratio * float(t_min_first) + MOVE_MARGIN
+        prof = ((0.0, a), (t1, b))
+    return spec.scenario(prof, dither, spec.duration if spec.duration is not None else t1 + tail)
+
 
 _FRICTION_FIELDS = {"beta": "beta", "A": "A", "B": "B", "C": "C", "S_f": "static", "C_f": "kinetic"}
 _FRICTION_SETS = ("no_vibration", "vibration")
@@ -137,21 +269,51 @@ class VerifySpec:
         Steps from rest (rad).
     dither : tuple of bool
         Vibration signal settings to run (default on and off).
-    duration : float
-        Simulated time per run (s).
+    duration : float, optional
+        Simulated time per run (s). Default 20 s for the set-point law; for
+        the tracking law each move's own (:func:`move_scenario`).
     payload : float, optional
         A fixed payload (kg) instead of sampling the payload range.
     spring, coulomb, backlash, friction, delay, impacts, substeps :
         Truth options and loop options of every run (see
         :class:`fjr_opt.simulate.Scenario`).
     max_settling_time : float
-        s (``inf`` disables).
-    max_overshoot : float
-        % of the step.
+        s (``inf`` disables); the set-point law's settling bound.
+    max_overshoot : float, optional
+        % of the step; default 2 % for the tracking law (the bar of DESIGN
+        §8), 5 % for the set-point law.
     max_steady_state_error : float
         rad.
     max_current : float, optional
         A; default the gain file's ``current_limit``.
+    moves : tuple of (float, float), optional
+        Tracking law: the moves to run, ``(from, to)`` pairs (rad), each from
+        rest at ``from`` (reached by a first move from rest at 0). Default
+        the gain file's own verification moves (``tracking.moves``: rest at 0
+        to the paper's 45, 120 and 150 deg, both signs, and back, as far as
+        the range reaches) plus ``random_moves`` random pairs.
+    random_moves : int
+        Tracking law, default moves: this many random setpoint pairs in the
+        certified range (seeded by ``seed``); the first half of them small
+        steps, 1 to 10 deg.
+    settling_ratio : float
+        Tracking law: a run passes when it settles within this multiple of
+        its move's minimum time ``T_min`` (:func:`min_times`). The settling
+        band is 2 % of the step or 1.5 encoder counts, whichever is wider
+        (:data:`fjr_opt.simulate.BAND_FLOOR_COUNTS`), and an overshoot within
+        1.5 counts passes too: a quantised loop may hold a limit cycle of
+        +-1 count, so a tighter bound on a small step would judge the encoder.
+    max_level : float
+        Tracking law: largest ``e^T P e`` allowed along the nominal run (1: it
+        never leaves the certified ellipsoid ``E``). ``E`` is certified for
+        the design model at nominal parameters, any payload of the range
+        declared; a tolerance sample's feed-forward mismatch is an additive
+        disturbance that the certificate does not bound (DESIGN §8), so the
+        samples' ``e^T P e`` is reported and not judged.
+    undeclared : bool
+        Tracking law: also run the robustness row for a payload that is not
+        declared (the range's ends mounted, the nominal declared); reported,
+        not part of the verdict.
     check_certificate : bool
         Re-check the gain file's certificate (False: report it as skipped).
     crosscheck : bool
@@ -187,7 +349,7 @@ class VerifySpec:
     include_nominal: bool = True
     setpoints: tuple = PAPER_SETPOINTS
     dither: tuple = (True, False)
-    duration: float = 20.0
+    duration: float | None = None
     payload: float | None = None
     spring: str = "smooth"
     coulomb: str = "smooth"
@@ -197,9 +359,14 @@ class VerifySpec:
     impacts: tuple = ()
     substeps: int | None = None
     max_settling_time: float = 15.0
-    max_overshoot: float = 5.0
+    max_overshoot: float | None = None
     max_steady_state_error: float = math.radians(0.1)
     max_current: float | None = None
+    moves: tuple | None = None
+    random_moves: int = 4
+    settling_ratio: float = 2.0
+    max_level: float = 1.0
+    undeclared: bool = True
     check_certificate: bool = True
     crosscheck: bool = True
     threads: int = 2
@@ -229,10 +396,30 @@ class VerifySpec:
         if not di:
             raise SimulationError("dither: give at least one setting (True and/or False)")
         set_(self, "dither", di)
-        for name in ("max_settling_time", "max_overshoot", "max_steady_state_error"):
+        for name in ("max_settling_time", "max_overshoot", "max_steady_state_error", "settling_ratio",
+                     "max_level"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or math.isnan(v) or v < 0:
+            if v is None and name == "max_overshoot":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v < 0:
                 raise SimulationError(f"{name}: expected a non-negative number, got {v!r}")
+        if self.duration is not None and not (isinstance(self.duration, (int, float))
+                                              and math.isfinite(self.duration) and self.duration > 0):
+            raise SimulationError(f"duration: must be a positive number of seconds, got {self.duration!r}")
+        if (isinstance(self.random_moves, bool) or not isinstance(self.random_moves, int)
+                or self.random_moves < 0):
+            raise SimulationError(f"random_moves: expected a non-negative integer, got {self.random_moves!r}")
+        if self.moves is not None:
+            try:
+                mv = tuple((float(a), float(b)) for a, b in self.moves)
+            except (TypeError, ValueError):
+                raise SimulationError(f"moves: expected (from, to) pairs of angles (rad), got {self.moves!r}") \
+                    from None
+            if not mv or not all(math.isfinite(v) for m in mv for v in m):
+                raise SimulationError(f"moves: expected finite (from, to) pairs (rad), got {self.moves!r}")
+            if any(a == b for a, b in mv):
+                raise SimulationError("moves: a move's start and target must differ")
+            set_(self, "moves", mv)
         if self.max_current is not None and not (self.max_current > 0):
             raise SimulationError(f"max_current: expected a positive current (A), got {self.max_current!r}")
         if self.threads < 1:
@@ -262,25 +449,46 @@ class VerifySpec:
                                   f"got {self.scheduler_timeout!r}")
         object.__setattr__(self, "executor", ex)
 
-    def scenario(self, setpoint: float, dither: bool) -> Scenario:
-        """The :class:`Scenario` of one run (before the parameter sample)."""
-        return Scenario(setpoint=setpoint, duration=self.duration, spring=self.spring,
+    def scenario(self, setpoint, dither: bool, duration: float | None = None) -> Scenario:
+        """The :class:`Scenario` of one run (before the parameter sample).
+
+        ``setpoint`` a step or a staircase (:class:`Scenario`); ``duration``
+        default the spec's (20 s when unset).
+        """
+        dur = duration if duration is not None else (self.duration if self.duration is not None else 20.0)
+        return Scenario(setpoint=setpoint, duration=dur, spring=self.spring,
                         coulomb=self.coulomb, backlash=self.backlash, friction=self.friction,
                         dither=dither, impacts=self.impacts, payload=self.payload, delay=self.delay,
                         substeps=self.substeps)
 
     def criteria(self, gains: Mapping) -> dict:
-        """The pass criteria in force (with the gain file's current limit filled in)."""
-        return {
-            "max_settling_time": self.max_settling_time,
-            "max_overshoot": self.max_overshoot,
+        """The pass criteria in force for this gain document's law.
+
+        The gain file's current limit is filled in. Set-point law: settling
+        within ``max_settling_time``; tracking law: within ``settling_ratio``
+        times each move's ``T_min``, and ``e^T P e <= max_level``.
+        """
+        tracking = law_kind(gains) == "tracking"
+        c = {
+            "law": law_kind(gains),
+            "max_overshoot": float(self.max_overshoot if self.max_overshoot is not None
+                                   else TRACKING_MAX_OVERSHOOT if tracking else SETPOINT_MAX_OVERSHOOT),
             "max_steady_state_error": self.max_steady_state_error,
             "max_current": float(self.max_current if self.max_current is not None else gains["current_limit"]),
         }
+        if tracking:
+            counts = float(gains["estimator"]["encoder_counts"])
+            c |= {"settling_ratio": self.settling_ratio, "max_level": self.max_level,
+                  "overshoot_floor": BAND_FLOOR_COUNTS * 2 * math.pi / counts if counts > 0 else 0.0}
+        else:
+            c["max_settling_time"] = self.max_settling_time
+        return c
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
         d["setpoints_deg"] = [math.degrees(v) for v in self.setpoints]
+        d["moves"] = None if self.moves is None else [list(m) for m in self.moves]
+        d["moves_deg"] = None if self.moves is None else [[math.degrees(a), math.degrees(b)] for a, b in self.moves]
         d["setpoints"] = list(self.setpoints)
         d["dither"] = list(self.dither)
         d["impacts"] = [list(i) if not hasattr(i, "time") else [i.time, i.torque, i.width] for i in self.impacts]
@@ -517,7 +725,7 @@ class RunRecord:
     sample : int
         Parameter sample index (0 is the nominal plant when included).
     setpoint : float
-        rad.
+        The (last) target, rad.
     dither : bool
     friction : str
         Friction set used.
@@ -525,6 +733,10 @@ class RunRecord:
     passed : bool
     failures : tuple of str
         Which criteria failed, with the values.
+    start : float
+        Tracking law: the move's start (rad; the run is at rest there first).
+    t_min : float, optional
+        Tracking law: the move's minimum time (s).
     """
 
     sample: int
@@ -534,11 +746,24 @@ class RunRecord:
     metrics: object
     passed: bool
     failures: tuple
+    start: float = 0.0
+    t_min: float | None = None
+
+    @property
+    def settling_ratio(self) -> float | None:
+        """Settling time over the move's ``T_min`` (tracking law), else None."""
+        if self.t_min is None:
+            return None
+        return self.metrics.settling_time / self.t_min
 
     def to_dict(self) -> dict:
-        return {"sample": self.sample, "setpoint_deg": math.degrees(self.setpoint), "dither": self.dither,
-                "friction": self.friction, "passed": self.passed, "failures": list(self.failures),
-                "metrics": self.metrics.to_dict()}
+        d = {"sample": self.sample, "setpoint_deg": math.degrees(self.setpoint), "dither": self.dither,
+             "friction": self.friction, "passed": self.passed, "failures": list(self.failures),
+             "metrics": self.metrics.to_dict()}
+        if self.t_min is not None:
+            d |= {"start_deg": math.degrees(self.start), "t_min": self.t_min,
+                  "settling_ratio": _json_safe(self.settling_ratio)}
+        return d
 
 
 @dataclass(frozen=True)
@@ -546,7 +771,10 @@ class Envelope:
     """The Monte-Carlo envelope of one (setpoint, dither) group, for plots.
 
     ``*_lo``/``*_hi`` are the pointwise min/max over the group's runs,
-    ``*_nom`` the first run (the nominal plant when included).
+    ``*_nom`` the first run (the nominal plant when included). Tracking law:
+    ``start`` the move's start (rad; None for the set-point law), the first
+    run's reference ``theta1_ref_nom`` and ``e^T P e`` (``level_nom``), and
+    the largest ``e^T P e`` over the runs (``level_hi``).
     """
 
     setpoint: float
@@ -564,14 +792,24 @@ class Envelope:
     h_nom: np.ndarray
     rule_labels: tuple
     runs: int
+    start: float | None = None
+    theta1_ref_nom: np.ndarray | None = None
+    level_nom: np.ndarray | None = None
+    level_hi: np.ndarray | None = None
 
 
-def _envelope_from(e: Mapping, setpoint: float, dither: bool) -> Envelope:
+def _envelope_from(e: Mapping, setpoint: float, dither: bool, start: float | None = None) -> Envelope:
     """An :class:`Envelope` from a merged envelope of :func:`fjr_opt.distributed.run_plan`."""
+    from .controller import REF_OUTPUTS
+
     f = e["first"]
+    ref = f.get("ref")
+    tracking = start is not None and ref is not None
     return Envelope(setpoint, dither, f["t"], e["theta1_lo"], e["theta1_hi"], f["theta1"],
                     e["V_lo"], e["V_hi"], f["V"], e["ia_lo"], e["ia_hi"], f["ia"], f["h"],
-                    tuple(f["rule_labels"]), int(e["runs"]))
+                    tuple(f["rule_labels"]), int(e["runs"]), start,
+                    ref[:, REF_OUTPUTS.index("theta1_ref")] if tracking else None,
+                    f.get("levels") if tracking else None, e.get("level_hi") if tracking else None)
 
 
 @dataclass(frozen=True)
@@ -606,6 +844,9 @@ class VerificationReport:
         (:class:`fjr_opt.simulate.StepChoice`) and its CVODES cross-check
         (:class:`fjr_opt.simulate.CrossCheck`, None when skipped);
         ``crosscheck_seconds``: the checks' wall time.
+    undeclared : tuple of dict
+        Tracking law: the robustness row of a payload mounted but not declared
+        (:func:`_undeclared_runs`), reported and not part of the verdict.
     """
 
     spec: VerifySpec
@@ -619,6 +860,11 @@ class VerificationReport:
     gains_checksum: str = ""
     execution: Mapping = field(default_factory=dict)
     numerics: Mapping = field(default_factory=dict)
+    undeclared: tuple = ()
+
+    @property
+    def tracking(self) -> bool:
+        return self.criteria.get("law") == "tracking"
 
     @property
     def runs_passed(self) -> bool:
@@ -665,7 +911,11 @@ class VerificationReport:
             "worst_i_a": worst("peak_current"),
             "worst_ise": worst("ise"),
             "exit_code": self.exit_code,
-        }) | {"worst_settling_time_unsettled": any(math.isinf(m.settling_time) for m in ms)}
+        } | ({"worst_settling_ratio": max((r.settling_ratio for r in self.runs
+                                           if r.settling_ratio is not None and not math.isnan(r.settling_ratio)),
+                                          default=math.nan),
+              "worst_level": worst("max_level")} if self.tracking else {})
+        ) | {"worst_settling_time_unsettled": any(math.isinf(m.settling_time) for m in ms)}
 
     def to_dict(self) -> dict:
         return _json_safe({
@@ -680,6 +930,7 @@ class VerificationReport:
             "numerics": dict(self.numerics),
             "samples": list(self.samples),
             "runs": [r.to_dict() for r in self.runs],
+            "undeclared_payload": list(self.undeclared),
         })
 
     def json_text(self) -> str:
@@ -697,19 +948,15 @@ class VerificationReport:
         return atomic_write(path, self.json_text().encode("utf-8"))
 
     def table(self) -> str:
-        """A plain-text summary table: one row per (setpoint, dither) group."""
+        """A plain-text summary table: one row per (setpoint or move, dither) group."""
+        if self.tracking:
+            return self._tracking_table()
         rows = [("setpoint", "dither", "runs", "fail", "settle max s", "overshoot max %",
                  "|sse| max deg", "|V| max", "|i_a| max A")]
         groups: dict = {}
         for r in self.runs:
             groups.setdefault((r.setpoint, r.dither), []).append(r)
-
-        def f(v, fmt):
-            if v is None or (isinstance(v, float) and math.isnan(v)):
-                return "-"
-            if isinstance(v, float) and math.isinf(v):
-                return "unsettled"
-            return format(v, fmt)
+        f = _cell
 
         for (sp, d), rs in groups.items():
             ms = [r.metrics for r in rs]
@@ -724,34 +971,91 @@ class VerificationReport:
                          str(sum(not r.passed for r in rs)), f(settle, ".2f"), f(over, ".1f"),
                          f(math.degrees(sse) if not math.isnan(sse) else sse, ".3f"),
                          f(max(m.peak_V for m in ms), ".1f"), f(max(m.peak_current for m in ms), ".2f")))
-        w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-        lines = ["  ".join(c.rjust(w[i]) if i >= 2 else c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
-        lines.insert(1, "  ".join("-" * x for x in w))
-        s = self.summary
+        lines = _aligned(rows, 2)
         c = self.criteria
         lines.append("")
         lines.append(f"criteria: settling <= {c['max_settling_time']:g} s, overshoot <= {c['max_overshoot']:g} %, "
                      f"|sse| <= {math.degrees(c['max_steady_state_error']):.3g} deg, "
                      f"|i_a| <= {c['max_current']:g} A, no divergence")
-        lines.append(f"certificate: {self.certificate.get('status')} ({self.certificate.get('message', '')})")
+        return "\n".join(lines + self._tail())
+
+    def _tracking_table(self) -> str:
+        rows = [("move deg", "dither", "runs", "fail", "T_min s", "settle max s", "/T_min max",
+                 "nominal /T_min", "overshoot max %", "|sse| max deg", "|V| max", "|i_a| max A",
+                 "e'Pe nominal", "e'Pe max")]
+        groups: dict = {}
+        for r in self.runs:
+            groups.setdefault((r.start, r.setpoint, r.dither), []).append(r)
+        f = _cell
+        nominal = self.spec.include_nominal
+        for (a, sp, d), rs in groups.items():
+            ms = [r.metrics for r in rs]
+            settle = math.inf if any(m.diverged for m in ms) else max(m.settling_time for m in ms)
+            ratios = [r.settling_ratio for r in rs]
+            over = max((m.overshoot for m in ms if not math.isnan(m.overshoot)), default=math.nan)
+            sse = max((abs(m.steady_state_error) for m in ms if not math.isnan(m.steady_state_error)),
+                      default=math.nan)
+            rows.append((f"{math.degrees(a):.4g} -> {math.degrees(sp):.4g}", "on" if d else "off", str(len(rs)),
+                         str(sum(not r.passed for r in rs)), f(rs[0].t_min, ".3f"), f(settle, ".2f"),
+                         f(max(ratios), ".2f"), f(ratios[0], ".2f") if nominal else "-", f(over, ".2f"),
+                         f(math.degrees(sse) if not math.isnan(sse) else sse, ".3f"),
+                         f(max(m.peak_V for m in ms), ".1f"), f(max(m.peak_current for m in ms), ".2f"),
+                         f(ms[0].max_level, ".3f") if nominal else "-", f(max(m.max_level for m in ms), ".3f")))
+        lines = _aligned(rows, 2)
+        c = self.criteria
+        lines.append("")
+        lines.append(f"criteria: settling <= {c['settling_ratio']:g} T_min of the move (the minimum-time limit on the "
+                     f"nominal plant), overshoot <= {c['max_overshoot']:g} % (or {BAND_FLOOR_COUNTS:g} encoder "
+                     f"counts, whichever is larger), "
+                     f"|sse| <= {math.degrees(c['max_steady_state_error']):.3g} deg, |i_a| <= {c['max_current']:g} A, "
+                     f"e'Pe <= {c['max_level']:g} on the nominal run (inside the certified ellipsoid E; the "
+                     f"tolerance samples' e'Pe is reported, not judged: E does not bound their feed-forward "
+                     f"mismatch), no divergence; the settling band is 2 % of the step or {BAND_FLOOR_COUNTS:g} "
+                     f"encoder counts, whichever is wider")
+        s = self.summary
+        if self.runs:
+            lines.append(f"worst over all runs: settling {_cell(s['worst_settling_ratio'], '.2f')} T_min, overshoot "
+                         f"{_cell(s['worst_overshoot'], '.2f')} %, |sse| "
+                         f"{_cell(s['worst_steady_state_error_deg'], '.3f')} deg, |V| {_cell(s['worst_V'], '.1f')} V, "
+                         f"|i_a| {_cell(s['worst_i_a'], '.2f')} A, e'Pe {_cell(s['worst_level'], '.3f')}")
+        for u in self.undeclared:
+            m = u["metrics"]
+            lines.append(f"undeclared payload (robustness, not part of the verdict): {u['mounted_kg']:g} kg mounted, "
+                         f"{u['declared_kg']:g} kg declared, 0 -> {u['setpoint_deg']:g} deg: settling "
+                         f"{_cell(u['settling_ratio'], '.2f')} T_min, overshoot {_cell(m['overshoot'], '.2f')} %, "
+                         f"e'Pe max {_cell(m['max_level'], '.3g')}"
+                         + ("" if u["would_pass"] else f" (would fail: {'; '.join(u['failures'])})"))
+        return "\n".join(lines + self._tail())
+
+    def _tail(self) -> list[str]:
+        lines = [f"certificate: {self.certificate.get('status')} ({self.certificate.get('message', '')})"]
         fails = [r for r in self.runs if not r.passed]
         for r in fails[:5]:
-            lines.append(f"  FAIL sample {r.sample}, {math.degrees(r.setpoint):g} deg, dither "
+            move = (f"{math.degrees(r.start):g} -> {math.degrees(r.setpoint):.4g} deg" if r.t_min is not None
+                    else f"{math.degrees(r.setpoint):g} deg")
+            lines.append(f"  FAIL sample {r.sample}, {move}, dither "
                          f"{'on' if r.dither else 'off'}: {'; '.join(r.failures)}")
         if len(fails) > 5:
             lines.append(f"  ... and {len(fails) - 5} more failing runs")
         if self.execution.get("note"):
             lines.append(f"execution: {self.execution['note']}")
-        for g in self.numerics.get("groups", ()):
+        for g in _numerics_summary(self.numerics.get("groups", ())):
             st, cc = g["step"], g.get("crosscheck")
             how = "given" if st["explicit"] else f"chosen from the plant, max |lambda| = {st['rate']:.3g} 1/s"
+            whose = "each group's" if "groups" in g else "the"
             chk = ("not cross-checked" if cc is None else
-                   f"CVODES cross-check on {cc['window']:g} s of the nominal run: |d theta| <= "
+                   f"CVODES cross-check on {cc['window']:g} s of "
+                   f"{whose} nominal run: |d theta| <= "
                    f"{cc['angle_error']:.1e} rad, |d i_a| <= {cc['current_error']:.1e} A ({cc['seconds']:.2f} s)")
-            lines.append(f"numerics {g['setpoint_deg']:g} deg, dither {'on' if g['dither'] else 'off'}: "
-                         f"RK4 {st['substeps']} substeps per sample ({how}); {chk}")
+            if "groups" in g:
+                where = f"all {g['groups']} groups"
+            elif "start_deg" in g:
+                where = f"{g['start_deg']:.4g} -> {g['setpoint_deg']:.4g} deg, dither {'on' if g['dither'] else 'off'}"
+            else:
+                where = f"{g['setpoint_deg']:g} deg, dither {'on' if g['dither'] else 'off'}"
+            lines.append(f"numerics {where}: RK4 {st['substeps']} substeps per sample ({how}); {chk}")
         lines.append(self.verdict())
-        return "\n".join(lines)
+        return lines
 
     def verdict(self) -> str:
         """The last line of :meth:`table`: the verdict, the certificate first, then the runs.
@@ -776,6 +1080,45 @@ class VerificationReport:
         from .plots import plot_report
 
         return plot_report(self, directory)
+
+
+def _numerics_summary(groups) -> list:
+    """The numerics lines of :meth:`VerificationReport.table`: one per group, or one for all.
+
+    When every group has the same substep choice and every cross-check
+    agreed, one line: the worst differences and the total time.
+    """
+    groups = list(groups)
+    if len(groups) <= 3:
+        return groups
+    steps = {(g["step"]["substeps"], g["step"]["explicit"]) for g in groups}
+    ccs = [g.get("crosscheck") for g in groups]
+    if len(steps) != 1 or (any(c is None for c in ccs) and not all(c is None for c in ccs)):
+        return groups
+    first = groups[0]
+    cc = None
+    if ccs[0] is not None:
+        cc = dict(ccs[0]) | {"angle_error": max(c["angle_error"] for c in ccs),
+                             "current_error": max(c["current_error"] for c in ccs),
+                             "seconds": sum(c["seconds"] for c in ccs)}
+    return [{"groups": len(groups), "step": first["step"] | {"rate": max(g["step"]["rate"] for g in groups)},
+             "crosscheck": cc}]
+
+
+def _cell(v, fmt: str) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if isinstance(v, float) and math.isinf(v):
+        return "unsettled"
+    return format(v, fmt)
+
+
+def _aligned(rows: list, left: int) -> list[str]:
+    """Rows of cells as aligned lines (the first ``left`` columns left-aligned), a rule under the header."""
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.rjust(w[i]) if i >= left else c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    lines.insert(1, "  ".join("-" * x for x in w))
+    return lines
 
 
 # ---------------------------------------------------------------------------
@@ -845,7 +1188,8 @@ def _deep_size(obj, seen: set | None = None) -> int:
     return size
 
 
-def memory_estimate(spec: VerifySpec, params: Params, gains: Mapping | None = None) -> dict:
+def memory_estimate(spec: VerifySpec, params: Params, gains: Mapping | None = None, *,
+                    groups: int | None = None, duration: float | None = None) -> dict:
     """What a verification keeps in memory for its samples and runs, before it starts.
 
     Per parameter sample: its row of uniform numbers, its dictionary and one
@@ -855,6 +1199,8 @@ def memory_estimate(spec: VerifySpec, params: Params, gains: Mapping | None = No
     sample and a record of this spec, not assumed. With ``gains``, also the
     trajectories being simulated at once (:func:`fjr_opt.simulate.run_memory`
     for each run of the ``threads`` tasks of up to 64 runs in flight).
+    ``groups`` (number of (move, dither) groups) and ``duration`` (longest
+    run, s) default to the set-point law's: the spec's setpoints and duration.
 
     Returns
     -------
@@ -863,7 +1209,7 @@ def memory_estimate(spec: VerifySpec, params: Params, gains: Mapping | None = No
         "trajectories", "bytes"}``.
     """
     n_samples = spec.samples + (1 if spec.include_nominal else 0)
-    n_groups = len(spec.setpoints) * len(spec.dither)
+    n_groups = groups if groups is not None else len(spec.setpoints) * len(spec.dither)
     sample = sample_parameters(params, 1, spec.seed, payload=spec.payload)[0]
     per_sample = (8 * len(_quantity_table(params)) + _deep_size(sample)
                   + n_groups * _deep_size(overrides_for(sample, "vibration")))
@@ -878,24 +1224,29 @@ def memory_estimate(spec: VerifySpec, params: Params, gains: Mapping | None = No
     if gains is not None:
         from .simulate import run_memory
 
-        n = int(round(spec.duration / float(gains["sample_time"])))
         ns = max(spec.scenario(spec.setpoints[0], d).n_substeps for d in spec.dither)
-        traj = run_memory(n, ns, len(gains["rules"])) * min(runs, 64 * spec.threads)
+        from .controller import rule_labels
+
+        dur = duration if duration is not None else spec.scenario(spec.setpoints[0], True).duration
+        n = int(round(dur / float(gains["sample_time"])))
+        traj = run_memory(n, ns, len(rule_labels(gains))) * min(runs, 64 * spec.threads)
     return {"samples": n_samples, "runs": runs, "bytes_per_sample": per_sample, "bytes_per_run": per_run,
             "trajectories": traj, "bytes": n_samples * per_sample + runs * per_run + traj}
 
 
-def _check_memory(spec: VerifySpec, params: Params, gains: Mapping) -> None:
+def _check_memory(spec: VerifySpec, params: Params, gains: Mapping, *, groups: int | None = None,
+                  duration: float | None = None) -> None:
     """Refuse a verification whose samples, runs and trajectories would not fit in the available memory."""
     limit = available_memory()
     if limit is None:
         return
-    est = memory_estimate(spec, params, gains)
+    est = memory_estimate(spec, params, gains, groups=groups, duration=duration)
     if est["bytes"] <= 0.5 * limit:
         return
     if est["trajectories"] > 0.25 * limit:
         raise SimulationError(
-            f"duration: runs of {spec.duration:g} s would need about {format_bytes(est['trajectories'])} of "
+            f"duration: runs of {duration if duration is not None else spec.scenario(0.0, True).duration:g} s "
+            f"would need about {format_bytes(est['trajectories'])} of "
             f"memory for the trajectories simulated at once, more than a quarter of the "
             f"{format_bytes(limit)} available; give a shorter duration (or fewer threads)")
     n_groups = max(1, est["runs"] // max(1, est["samples"]))
@@ -911,15 +1262,26 @@ def _check_memory(spec: VerifySpec, params: Params, gains: Mapping) -> None:
 # ---------------------------------------------------------------------------
 # verify
 # ---------------------------------------------------------------------------
-def _judge(m, crit: Mapping) -> tuple[str, ...]:
+def _judge(m, crit: Mapping, t_min: float | None = None, on_E: bool = True) -> tuple[str, ...]:
     f = []
     if m.diverged:
         return (f"diverged at t = {m.diverged_at:.2f} s",)
-    if not (m.settling_time <= crit["max_settling_time"]):
+    if t_min is not None:
+        bound = crit["settling_ratio"] * t_min
+        if not (m.settling_time <= bound):
+            f.append("not settled" if math.isinf(m.settling_time) else
+                     f"settling {m.settling_time:.2f} s = {m.settling_time / t_min:.2f} T_min > "
+                     f"{crit['settling_ratio']:g} T_min = {bound:.2f} s")
+        if on_E and not (m.max_level <= crit["max_level"]):
+            f.append(f"max e'Pe {m.max_level:.3g} > {crit['max_level']:g} (left the certified ellipsoid)")
+    elif not (m.settling_time <= crit["max_settling_time"]):
         f.append("not settled" if math.isinf(m.settling_time) else
                  f"settling {m.settling_time:.2f} s > {crit['max_settling_time']:g} s")
-    if m.overshoot > crit["max_overshoot"]:
-        f.append(f"overshoot {m.overshoot:.1f} % > {crit['max_overshoot']:g} %")
+    over_bound = crit["max_overshoot"]
+    if crit.get("overshoot_floor") and m.step:
+        over_bound = max(over_bound, 100.0 * crit["overshoot_floor"] / abs(m.step))
+    if m.overshoot > over_bound:
+        f.append(f"overshoot {m.overshoot:.2f} % > {over_bound:.3g} %")
     if not (abs(m.steady_state_error) <= crit["max_steady_state_error"]):
         f.append(f"|sse| {math.degrees(abs(m.steady_state_error)):.3f} deg > "
                  f"{math.degrees(crit['max_steady_state_error']):.3g} deg")
@@ -972,8 +1334,19 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
     else:
         raise GainFileError(f"expected a gain file path or a gain dictionary, got {type(gainfile_or_dict).__name__}")
     p = find_model(gains, gain_path, params)
-    check_setpoint(gains, np.array(spec.setpoints))
-    _check_memory(spec, p, gains)
+    tracking = law_kind(gains) == "tracking"
+    if tracking:
+        moves = spec.moves if spec.moves is not None else default_moves(gains, spec.random_moves, spec.seed)
+        check_setpoint(gains, np.array([v for m in moves for v in m]))
+        tmins = min_times(p, sorted(set(moves) | {(0.0, a) for a, _ in moves if a != 0.0}))
+        alpha = min(float(b["certificate"]["decay_rate"]) for b in gains["bands"])
+        runs_of = [(m, move_scenario(spec, m, tmins[m], tmins.get((0.0, m[0])), d, alpha)) for d in spec.dither
+                   for m in moves]
+    else:
+        check_setpoint(gains, np.array(spec.setpoints))
+        tmins = {}
+        runs_of = [((0.0, sp), spec.scenario(sp, d)) for d in spec.dither for sp in spec.setpoints]
+    _check_memory(spec, p, gains, groups=len(runs_of), duration=max(sc.duration for _, sc in runs_of))
     crit = spec.criteria(gains)
     cert = (certificate_status(gains, p) if spec.check_certificate
             else {"status": "skipped", "holds": False, "message": "not checked (on request)"})
@@ -983,18 +1356,17 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
     from .distributed import Group, Plan, default_jit, run_plan
 
     groups, keys, numerics = [], [], []
-    for d in spec.dither:
-        for sp in spec.setpoints:
-            sc = spec.scenario(sp, d)
-            fr = resolve_friction(sc.friction, d, sc.coulomb)
-            ovs = tuple(overrides_for(s, fr) for s in samples)
-            # one substep count per group, fixed here: the results do not depend on the executor
-            step = step_for(p, gains, sc, ovs)
-            sc = replace(sc, substeps=step.substeps)
-            groups.append(Group(sc, fr, ovs))
-            keys += [(k, sp, d, fr) for k in range(len(samples))]
-            numerics.append({"setpoint_deg": math.degrees(sp), "dither": d, "step": step.to_dict(),
-                             "crosscheck": None})
+    for (a, sp), sc in runs_of:
+        d = bool(sc.dither)
+        fr = resolve_friction(sc.friction, d, sc.coulomb)
+        ovs = tuple(overrides_for(s, fr) for s in samples)
+        # one substep count per group, fixed here: the results do not depend on the executor
+        step = step_for(p, gains, sc, ovs)
+        sc = replace(sc, substeps=step.substeps)
+        groups.append(Group(sc, fr, ovs))
+        keys += [(k, a, sp, d, fr) for k in range(len(samples))]
+        numerics.append({"setpoint_deg": math.degrees(sp), "dither": d, "step": step.to_dict(),
+                         "crosscheck": None} | ({"start_deg": math.degrees(a)} if tracking else {}))
     t_cc = time.perf_counter()
     if spec.crosscheck:
         for g, num in zip(groups, numerics):
@@ -1004,7 +1376,9 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
                 raise NumericalError(
                     f"the simulator, not the controller, failed: on the "
                     f"{'nominal' if spec.include_nominal else 'first sampled'} run to "
-                    f"{num['setpoint_deg']:g} deg (vibration signal {'on' if num['dither'] else 'off'}) the "
+                    f"{num['setpoint_deg']:g} deg"
+                    + (f" from {num['start_deg']:g} deg" if "start_deg" in num else "")
+                    + f" (vibration signal {'on' if num['dither'] else 'off'}) the "
                     f"fast path (RK4, {cc.substeps} substeps per {1e3 * float(gains['sample_time']):g} ms sample) "
                     f"and CVODES driven by the same voltages differ by {cc.angle_error:.3g} rad and "
                     f"{cc.current_error:.3g} A by t = {cc.worst_at:.3g} s (tolerances {cc.angle_tol:g} rad, "
@@ -1024,14 +1398,52 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         if bar is not None:
             bar.close()
     runs = []
-    for (k, sp, d, fr), m in zip(keys, out.metrics):
-        fails = _judge(m, crit)
-        runs.append(RunRecord(k, sp, d, fr, m, not fails, fails))
-    envs = tuple(_envelope_from(e, g.scenario.final_setpoint, bool(g.scenario.dither))
-                 for g, e in zip(groups, out.envelopes))
+    for (k, a, sp, d, fr), m in zip(keys, out.metrics):
+        tm = tmins[(a, sp)] if tracking else None
+        # E is certified for the design model at nominal parameters: the tolerance samples' feed-forward
+        # mismatch is a disturbance the certificate does not bound (DESIGN §8), so their e'Pe is reported only
+        fails = _judge(m, crit, tm, on_E=spec.include_nominal and k == 0)
+        runs.append(RunRecord(k, sp, d, fr, m, not fails, fails, a, tm))
+    envs = tuple(_envelope_from(e, g.scenario.final_setpoint, bool(g.scenario.dither),
+                                mv[0] if tracking else None)
+                 for g, e, (mv, _) in zip(groups, out.envelopes, runs_of))
+    undeclared = _undeclared_runs(p, gains, spec, tmins, crit) if tracking and spec.undeclared else ()
     return VerificationReport(
         spec=spec, criteria=crit, certificate=cert, runs=tuple(runs), samples=tuple(samples),
         envelopes=envs, model={"name": p.name, "source": p.source, "sha256": p.sha256},
         elapsed=time.perf_counter() - t0, gains_checksum=str(gains.get("checksum", "")),
         execution=out.execution, numerics={"groups": numerics, "crosscheck_seconds": t_cc},
+        undeclared=undeclared,
     )
+
+
+def _undeclared_runs(p: Params, gains: Mapping, spec: VerifySpec, tmins: Mapping, crit: Mapping) -> tuple:
+    """The robustness row: a payload mounted but not declared (not part of the verdict).
+
+    The nominal plant with each end of the design's payload range mounted
+    while the law is told the nominal payload, on the longest move from rest
+    at 0 among the verified ones, with the first vibration setting.
+    """
+    from .simulate import simulate
+
+    lo_m, hi_m = (float(v) for v in gains["tracking"]["payload_range"])
+    nominal = float(p.link.payload.nominal)
+    from0 = [m for m in tmins if m[0] == 0.0]
+    if not from0:
+        return ()
+    move = max(from0, key=lambda m: (abs(m[1]), m[1]))
+    out = []
+    for mounted in (lo_m, hi_m):
+        if abs(mounted - nominal) < 1e-12:
+            continue
+        alpha = min(float(b["certificate"]["decay_rate"]) for b in gains["bands"])
+        sc = replace(move_scenario(spec, move, tmins[move], None, spec.dither[0], alpha), payload=mounted,
+                     declared_payload=nominal)
+        res = simulate(p, gains, sc)
+        m = res.metrics
+        fails = _judge(m, crit, tmins[move])
+        out.append({"mounted_kg": mounted, "declared_kg": nominal, "start_deg": 0.0,
+                    "setpoint_deg": math.degrees(move[1]), "dither": bool(spec.dither[0]), "t_min": tmins[move],
+                    "settling_ratio": _json_safe(m.settling_time / tmins[move]), "metrics": m.to_dict(),
+                    "would_pass": not fails, "failures": list(fails)})
+    return tuple(out)

@@ -366,6 +366,10 @@ def test_6_resource_and_range_guards(work):
         (("synthesize", "m.toml", "--law", "setpoint", "-o", "x.json", "--phi-max", "-10"), ("--phi-max", "degrees")),
         (("verify", "G.json", "--samples", "-1"), ("--samples",)),
         (("verify", "G.json", "--threads", "0"), ("--threads",)),
+        (("verify", "G.json", "--moves", "0:45"), ("--moves", "set-point law", "--setpoints")),
+        (("verify", "G.json", "--moves", "0:45,"), ("--moves", "FROM:TO")),
+        (("verify", "G.json", "--random-moves", "-1"), ("--random-moves",)),
+        (("verify", "G.json", "--settling-ratio", "0"), ("--settling-ratio",)),
         (("simulate", "G.json", "--setpoint", "45", "--duration", "-2"), ("--duration",)),
     ]
     for (cmd, needles), res in zip(cases, run_many([c for c, _ in cases], work)):

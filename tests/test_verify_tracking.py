@@ -1,0 +1,248 @@
+"""Verification of a tracking gain file (DESIGN §8, issue: certified fast moves).
+
+Moves between setpoint pairs from rest, each judged against its own
+minimum time; e'Pe of the nominal run against the certified ellipsoid; the
+undeclared-payload row outside the verdict; the settling band's encoder floor;
+the quasi-static armature of the minimum-time problem on a stiff servo.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fjr_opt.mintime import min_time_step
+from fjr_opt.plant import STATES
+from fjr_opt.simulate import BAND_FLOOR_COUNTS, Scenario, compute_metrics, error_levels, simulate
+from fjr_opt.verify import (
+    SMALL_MOVE,
+    VerifySpec,
+    default_moves,
+    min_times,
+    move_scenario,
+    verify,
+)
+
+D = math.radians
+
+
+def _run_args(doc, **kw):
+    spec = dict(samples=1, dither=(False,), random_moves=0, crosscheck=False, check_certificate=False,
+                undeclared=False)
+    spec.update(kw)
+    return VerifySpec(**spec)
+
+
+# ---------------------------------------------------------------------------
+# moves
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def gdoc(tracking_design):
+    """The tracking gain document as written (what verify reads)."""
+    from fjr_opt.gainfile import gains_to_dict
+
+    return gains_to_dict(tracking_design)
+
+
+def test_default_moves_are_the_files_own_then_seeded_random_pairs_small_first(tracking_doc):
+    own = [tuple(m) for m in tracking_doc["tracking"]["moves"]]
+    lo, hi = tracking_doc["setpoints"]
+    moves = default_moves(tracking_doc, 6, seed=3)
+    assert list(moves[:len(own)]) == own
+    extra = moves[len(own):]
+    assert len(extra) == 6
+    for k, (a, b) in enumerate(extra):
+        assert lo <= a <= hi and lo <= b <= hi and a != b
+        if k < 3:
+            assert SMALL_MOVE[0] - 1e-12 <= abs(b - a) <= SMALL_MOVE[1] + 1e-12
+    assert default_moves(tracking_doc, 6, seed=3) == moves
+    assert default_moves(tracking_doc, 6, seed=4)[len(own):] != extra
+    # the gain file's own moves reach the paper's steps both ways
+    assert any(abs(a) < 1e-12 and abs(b - D(150)) < 1e-9 for a, b in own)
+    assert any(abs(b) < 1e-12 and abs(a + D(150)) < 1e-9 for a, b in own)
+
+
+def test_a_move_from_elsewhere_first_reaches_its_start_then_holds_long_enough(tracking_doc):
+    spec = VerifySpec(samples=0)
+    sc = move_scenario(spec, (0.0, D(45)), 1.3, None, True, 0.9)
+    assert sc.setpoint == ((0.0, D(45)),)
+    assert sc.duration == pytest.approx(max(2 * 1.3 + 3.0, 8.0 / 0.9 + 1.0))
+    sc = move_scenario(spec, (D(45), 0.0), 1.3, 1.33, False, 50.0)
+    t1 = 2 * 1.33 + 3.0
+    assert sc.setpoint == ((0.0, D(45)), (t1, 0.0))
+    assert sc.duration == pytest.approx(t1 + 2 * 1.3 + 3.0)
+
+
+def test_min_times_are_the_minimum_time_moves_of_the_nominal_plant(params):
+    mv = ((0.0, D(45)), (D(45), 0.0))
+    t = min_times(params, mv)
+    assert t[mv[0]] == pytest.approx(min_time_step(params, D(45)).T, rel=1e-9)
+    assert t[mv[1]] == pytest.approx(min_time_step(params, 0.0, theta_0=D(45)).T, rel=1e-9)
+
+
+# ---------------------------------------------------------------------------
+# the Monte-Carlo verdict of a tracking file
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def report(gdoc):
+    doc = gdoc
+    spec = VerifySpec(samples=2, dither=(False,), moves=((0.0, D(45)), (D(45), D(40))), crosscheck=False,
+                      undeclared=True)
+    return doc, verify(doc, spec)
+
+
+def test_each_run_is_judged_against_its_own_moves_minimum_time(report, params):
+    doc, rep = report
+    assert rep.tracking and rep.criteria["max_overshoot"] == 2.0
+    t = min_times(params, ((0.0, D(45)), (D(45), D(40))))
+    for r in rep.runs:
+        assert r.t_min == t[(r.start, r.setpoint)]
+        assert r.settling_ratio == pytest.approx(r.metrics.settling_time / r.t_min)
+    assert {(round(math.degrees(r.start)), round(math.degrees(r.setpoint))) for r in rep.runs} == {(0, 45), (45, 40)}
+    # the nominal run of a move from 45 deg starts there: its step is the 5 deg of the move
+    nom = [r for r in rep.runs if r.sample == 0 and r.start != 0.0][0]
+    assert nom.metrics.step == pytest.approx(D(-5), abs=D(0.2))
+    assert rep.passed and rep.exit_code == 0
+    assert "T_min" in rep.table() and "e'Pe" in rep.table()
+
+
+def test_the_nominal_runs_level_is_e_P_e_along_the_run_and_inside_E(report, params):
+    doc, rep = report
+    nom = [r for r in rep.runs if r.sample == 0 and r.start == 0.0][0]
+    sc = move_scenario(rep.spec, (0.0, D(45)), nom.t_min, None, False,
+                       min(b["certificate"]["decay_rate"] for b in doc["bands"]))
+    res = simulate(params, doc, sc)
+    ref = res.reference
+    P = np.array(doc["bands"][0]["certificate"]["P"])
+    n = len(res.V)
+    e = np.column_stack([res.x[:n, 0] - ref["theta1_ref"], res.x[:n, 1] - ref["dtheta1_ref"],
+                         res.x[:n, 2] - ref["theta2_ref"], res.x[:n, 3] - ref["dtheta2_ref"], ref["int_e"]])
+    by_hand = np.array([v @ P @ v for v in e])
+    assert np.allclose(error_levels(doc, res.x, res.ref), by_hand, rtol=1e-12, atol=0)
+    assert nom.metrics.max_level == pytest.approx(by_hand.max(), rel=1e-9)
+    assert 0 < nom.metrics.max_level <= 1.0
+
+
+def test_leaving_E_fails_the_nominal_run_only(gdoc):
+    rep = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=1, max_level=1e-9))
+    nom = [r for r in rep.runs if r.sample == 0][0]
+    other = [r for r in rep.runs if r.sample != 0][0]
+    assert not nom.passed and any("left the certified ellipsoid" in f for f in nom.failures)
+    assert not any("ellipsoid" in f for f in other.failures)
+    assert rep.exit_code == 1
+
+
+def test_settling_beyond_the_ratio_of_T_min_fails(gdoc):
+    rep = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=0, settling_ratio=0.5))
+    (r,) = rep.runs
+    assert not r.passed and any("T_min" in f for f in r.failures)
+
+
+def test_the_undeclared_payload_row_is_reported_outside_the_verdict(report):
+    doc, rep = report
+    lo, hi = doc["tracking"]["payload_range"]
+    assert rep.undeclared and {u["mounted_kg"] for u in rep.undeclared} <= {lo, hi}
+    for u in rep.undeclared:
+        assert u["declared_kg"] != u["mounted_kg"]
+        assert u["metrics"]["max_level"] is not None
+    # the verdict is the runs' and the certificate's alone
+    assert rep.passed == (all(r.passed for r in rep.runs) and rep.certificate_holds)
+    assert "undeclared payload" in rep.table()
+    d = json.loads(rep.json_text())
+    assert len(d["undeclared_payload"]) == len(rep.undeclared)
+
+
+def test_the_report_figures_show_reference_response_and_level(report):
+    from fjr_opt.plots import render_report, report_figure_names
+
+    doc, rep = report
+    files = render_report(rep)
+    names = report_figure_names(rep.spec.setpoints, rep.spec.dither, rep.spec.moves)
+    assert sorted(files) == sorted(names)
+    assert "response_0to45deg_nodither.png" in files
+    env = rep.envelopes[0]
+    assert env.theta1_ref_nom is not None and env.level_nom is not None
+    assert np.all(env.level_hi >= env.level_nom - 1e-15)
+    assert all(data[:8] == b"\x89PNG\r\n\x1a\n" for data in files.values())
+
+
+# ---------------------------------------------------------------------------
+# the settling band's encoder floor
+# ---------------------------------------------------------------------------
+def test_a_small_step_holding_a_one_count_limit_cycle_settles_with_the_floor_only():
+    counts = 4096
+    q = 2 * math.pi / counts
+    Ts, n = 0.01, 600
+    t = np.arange(n + 1) * Ts
+    step = D(2.0)
+    th = np.full(n + 1, step)
+    th[:50] = np.linspace(0, step, 50)
+    th[100:] += q * np.where(np.arange(n + 1 - 100) % 2 == 0, 1.0, -1.0)  # +-1 count around the target
+    x = np.zeros((n + 1, len(STATES)))
+    x[:, 0] = th
+    td = np.full(n + 1, step)
+    z = np.zeros(n)
+    without = compute_metrics(t, td, x, z, z, z)
+    with_floor = compute_metrics(t, td, x, z, z, z, band_floor=BAND_FLOOR_COUNTS * q)
+    assert math.isinf(without.settling_time)  # 2 % of 2 deg is 0.04 deg, less than one count (0.088 deg)
+    # in the band from the ramp's last 1.5 counts on: where step - theta1 first drops to the floor
+    k = int(np.flatnonzero(step - th[:50] <= BAND_FLOOR_COUNTS * q + 1e-15)[0])
+    assert with_floor.settling_time == pytest.approx(t[k], abs=1e-12)
+
+
+def test_simulate_applies_the_encoder_floor_of_its_gain_file(gdoc, params):
+    tracking_doc = gdoc
+    res = simulate(params, gdoc, Scenario(setpoint=D(3.0), duration=6.0, dither=False))
+    assert res.info["band_floor"] == pytest.approx(
+        BAND_FLOOR_COUNTS * 2 * math.pi / tracking_doc["estimator"]["encoder_counts"])
+
+
+# ---------------------------------------------------------------------------
+# the minimum time of a stiff armature
+# ---------------------------------------------------------------------------
+def test_minimum_time_of_a_stiff_armature_is_quasi_static_and_agrees_with_the_full_model():
+    from fjr_opt.params import load_params
+
+    from conftest import ROOT
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        p = load_params(ROOT / "models" / "quanser_rotflex.toml")
+    auto = min_time_step(p, D(45), N=40)
+    assert auto.armature == "quasi-static"
+    assert np.max(np.abs(auto.x[:, 4])) <= p.motor.current_max.nominal * (1 + 1e-6)
+    # the full 6-state model, with substeps short enough for its 69 us armature (h |lambda| = 1.2)
+    full = min_time_step(p, D(45), armature="full", N=40, substeps=80, T_guess=auto.T)
+    assert full.armature == "full"
+    # the quasi-static current does not lag the voltage's steps: a little faster, by about L/R per interval
+    LR = p.motor.inductance.nominal / p.motor.resistance.nominal
+    assert 0 < full.T - auto.T <= 40 * LR
+
+
+# ---------------------------------------------------------------------------
+# the command line
+# ---------------------------------------------------------------------------
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "fjr_opt.cli", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_verify_of_a_tracking_file_takes_moves(tmp_path, tracking_design):
+    from fjr_opt.gainfile import write_gainfile
+
+    g = tmp_path / "g.json"
+    write_gainfile(g, tracking_design)
+    out = _cli("verify", str(g), "--moves", "0:-45,-45:-40", "--random-moves", "0", "--samples", "0",
+               "--dither-runs", "off", "--json", str(tmp_path / "r.json"))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "0 -> -45" in out.stdout and "-45 -> -40" in out.stdout and "PASSED" in out.stdout
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert [round(r["start_deg"]) for r in rep["runs"]] == [0, -45]
+    bad = _cli("verify", str(g), "--moves", "10:10")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr and "FROM:TO" in bad.stderr
