@@ -211,9 +211,12 @@ def main(argv=None) -> int:
     nom = float(params.link.payload.nominal)
 
     td, tdoc, tfile, t_synth = tracking_design(params, dirs, NAME)
+    # both designs are judged by the same criteria here: the set-point law's (verify judges a tracking
+    # file on moves against T_min and E instead); the limits they share must agree
     tcrit = VerifySpec().criteria(tdoc)
-    if tcrit != crit:
-        raise SystemExit(f"uncertainty: the two gain files give different pass criteria ({crit} / {tcrit})")
+    shared = ("max_steady_state_error", "max_current")
+    if any(tcrit[k] != crit[k] for k in shared):
+        raise SystemExit(f"uncertainty: the two gain files give different limits ({crit} / {tcrit})")
     tcert = certificate_status(tdoc)
     tmin = MinTime(params, 30 if args.quick else 100)(SETPOINT)
     laws = (("set-point", label, doc, None), ("tracking", LABEL, tdoc, td))

@@ -200,7 +200,7 @@ def test_cli_bad_file_is_one_paragraph_exit_2(tmp_path, model_path, capsys):
     bad.write_text(text)
     assert main(["model", str(bad)]) == 2
     err = capsys.readouterr().err
-    assert "motor.inertia: must be positive" in err
+    assert "motor.inertia: must be positive" in " ".join(err.split())  # the paragraph wraps where the path ends
     assert "Traceback" not in err
     assert "\n\n" not in err.strip()
 

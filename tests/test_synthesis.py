@@ -161,7 +161,7 @@ def test_one_rule_guaranteed_cost_is_the_riccati_value(params):
     q, r = (1.0, 0.5, 1.0, 0.5, 2.0), 0.1
     x0 = np.array([-0.5, 0.0, -0.6, 0.0, 0.0])
     g = synthesize(ts, DesignSpec(law="setpoint", decay=0.0, steps=(), initial_errors=(tuple(x0),), input_bound=False,
-                                  current_bound=False, region_bound=False, q=q, r=r, margin=1e-9))
+                                  current_bound=False, region_bound=False, q=q, r=r, margin=1e-7))
     P = scipy.linalg.solve_continuous_are(A, B, np.diag(q), np.array([[r]]))
     assert g.gamma == pytest.approx(float(x0 @ P @ x0), rel=1e-5)
     np.testing.assert_allclose(g.K[0], (B.T @ P / r).ravel(), rtol=2e-3, atol=2e-3)
