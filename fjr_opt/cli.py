@@ -590,9 +590,13 @@ def _register_simulate_verify(sub) -> None:
     sp = sub.add_parser(
         "verify", help="certificate re-check and Monte-Carlo verification of a gain file",
         description="Re-check the gain file's certificate and run N parameter samples (uniform in the "
-                    "tolerances and the payload range, seeded) x setpoints x vibration signal on/off on the "
-                    "full plant. Exit 0: every run passes and the certificate holds; 1: a run fails; "
-                    "3: the runs pass but the certificate does not hold; 2: bad input.",
+                    "tolerances and the payload range, seeded) plus the nominal plant x moves (tracking law) or "
+                    "steps from rest (set-point law) x vibration signal on/off on the full plant. Tracking law: "
+                    "each run settles within --settling-ratio x its move's minimum time, overshoots by at most "
+                    "2 %%, ends within 0.1 deg, keeps |i_a| within the limit, and the nominal run stays in the "
+                    "certified ellipsoid E (e'Pe <= 1). Exit 0: every run passes and the certificate holds; "
+                    "1: a run fails; 3: the runs pass but the certificate does not hold; 2: bad input; "
+                    "4: the fast simulator disagrees with CVODES.",
     )
     sp.add_argument("gains", metavar="GAINS.json")
     sp.add_argument("--samples", type=_nonneg_int, default=50, metavar="N",

@@ -45,7 +45,11 @@ mounted. Its criteria (DESIGN §8):
     2 % settling within 2 ``T_min`` of the move, ``T_min`` its minimum time on
     the nominal plant (:func:`min_times`, :func:`fjr_opt.mintime.min_time_step`).
 ``max_overshoot`` = 2 %
-``max_steady_state_error`` = 0.1 deg, ``max_current`` as above.
+``max_steady_state_error`` = 0.1 deg with the vibration signal on
+    Without it, Coulomb friction and the integrator may hunt around the
+    target (the paper's reason for the vibration signal): reported, not
+    judged (``sse_with_vibration_only``).
+``max_current`` as above.
 ``max_level`` = 1
     ``max e^T P e`` of the nominal run (:func:`fjr_opt.simulate.error_levels`):
     it never leaves the certified ellipsoid ``E``. The tolerance samples'
@@ -188,12 +192,13 @@ def default_moves(gains: Mapping, random_moves: int = 4, seed: int = 0) -> tuple
 _MIN_TIMES: dict = {}
 
 
-def min_times(params: Params, moves, *, progress: Callable[[str], None] | None = None) -> dict:
+def min_times(params: Params, moves, *, progress: Callable[[int, int], None] | None = None) -> dict:
     """Minimum time ``T_min`` (s) of each rest-to-rest move on the nominal plant.
 
     :func:`fjr_opt.mintime.min_time_step` under the drive's voltage limit and
     the motor's ``i_max``, nominal parameters and payload, the friction set
     without the vibration signal; cached per parameter file and move.
+    ``progress(done, total)`` is called after each move.
 
     Returns
     -------
@@ -209,11 +214,10 @@ def min_times(params: Params, moves, *, progress: Callable[[str], None] | None =
     from .mintime import min_time_step
 
     out = {}
-    for a, b in moves:
+    moves = list(moves)
+    for k, (a, b) in enumerate(moves):
         key = (params.sha256, round(a, 12), round(b, 12))
         if key not in _MIN_TIMES:
-            if progress is not None:
-                progress(f"T_min {math.degrees(a):+.1f} -> {math.degrees(b):+.1f} deg")
             try:
                 _MIN_TIMES[key] = float(min_time_step(params, b, theta_0=a).T)
             except ModelError as exc:
@@ -221,6 +225,8 @@ def min_times(params: Params, moves, *, progress: Callable[[str], None] | None =
                                       f"deg, the yardstick of its settling bound, could not be computed: {exc}; "
                                       "give --moves without it") from None
         out[(a, b)] = _MIN_TIMES[key]
+        if progress is not None:
+            progress(k + 1, len(moves))
     return out
 
 
@@ -310,6 +316,13 @@ class VerifySpec:
         declared; a tolerance sample's feed-forward mismatch is an additive
         disturbance that the certificate does not bound (DESIGN §8), so the
         samples' ``e^T P e`` is reported and not judged.
+    sse_with_vibration_only : bool
+        Tracking law: judge the steady-state error of the runs with the
+        vibration signal on only (DESIGN §8's bar); without it the Coulomb
+        friction and the integrator may hunt around the target (on the paper's
+        robot a tolerance sample swings -0.07 to +0.11 deg with a period of
+        about 6 s at 150 deg, still after 40 s): the paper's reason for the
+        vibration signal. Their error is reported either way.
     undeclared : bool
         Tracking law: also run the robustness row for a payload that is not
         declared (the range's ends mounted, the nominal declared); reported,
@@ -366,6 +379,7 @@ class VerifySpec:
     random_moves: int = 4
     settling_ratio: float = 2.0
     max_level: float = 1.0
+    sse_with_vibration_only: bool = True
     undeclared: bool = True
     check_certificate: bool = True
     crosscheck: bool = True
@@ -479,6 +493,7 @@ class VerifySpec:
         if tracking:
             counts = float(gains["estimator"]["encoder_counts"])
             c |= {"settling_ratio": self.settling_ratio, "max_level": self.max_level,
+                  "sse_with_vibration_only": self.sse_with_vibration_only,
                   "overshoot_floor": BAND_FLOOR_COUNTS * 2 * math.pi / counts if counts > 0 else 0.0}
         else:
             c["max_settling_time"] = self.max_settling_time
@@ -1007,8 +1022,10 @@ class VerificationReport:
         lines.append(f"criteria: settling <= {c['settling_ratio']:g} T_min of the move (the minimum-time limit on the "
                      f"nominal plant), overshoot <= {c['max_overshoot']:g} % (or {BAND_FLOOR_COUNTS:g} encoder "
                      f"counts, whichever is larger), "
-                     f"|sse| <= {math.degrees(c['max_steady_state_error']):.3g} deg, |i_a| <= {c['max_current']:g} A, "
-                     f"e'Pe <= {c['max_level']:g} on the nominal run (inside the certified ellipsoid E; the "
+                     f"|sse| <= {math.degrees(c['max_steady_state_error']):.3g} deg"
+                     + (" with the vibration signal on (reported without it: friction and the integrator may hunt)"
+                        if c.get("sse_with_vibration_only") else "")
+                     + f", |i_a| <= {c['max_current']:g} A, e'Pe <= {c['max_level']:g} on the nominal run (inside the certified ellipsoid E; the "
                      f"tolerance samples' e'Pe is reported, not judged: E does not bound their feed-forward "
                      f"mismatch), no divergence; the settling band is 2 % of the step or {BAND_FLOOR_COUNTS:g} "
                      f"encoder counts, whichever is wider")
@@ -1262,7 +1279,7 @@ def _check_memory(spec: VerifySpec, params: Params, gains: Mapping, *, groups: i
 # ---------------------------------------------------------------------------
 # verify
 # ---------------------------------------------------------------------------
-def _judge(m, crit: Mapping, t_min: float | None = None, on_E: bool = True) -> tuple[str, ...]:
+def _judge(m, crit: Mapping, t_min: float | None = None, on_E: bool = True, dither: bool = True) -> tuple[str, ...]:
     f = []
     if m.diverged:
         return (f"diverged at t = {m.diverged_at:.2f} s",)
@@ -1282,7 +1299,8 @@ def _judge(m, crit: Mapping, t_min: float | None = None, on_E: bool = True) -> t
         over_bound = max(over_bound, 100.0 * crit["overshoot_floor"] / abs(m.step))
     if m.overshoot > over_bound:
         f.append(f"overshoot {m.overshoot:.2f} % > {over_bound:.3g} %")
-    if not (abs(m.steady_state_error) <= crit["max_steady_state_error"]):
+    if ((dither or not crit.get("sse_with_vibration_only"))
+            and not (abs(m.steady_state_error) <= crit["max_steady_state_error"])):
         f.append(f"|sse| {math.degrees(abs(m.steady_state_error)):.3f} deg > "
                  f"{math.degrees(crit['max_steady_state_error']):.3g} deg")
     if not (m.peak_current <= crit["max_current"]):
@@ -1338,7 +1356,12 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
     if tracking:
         moves = spec.moves if spec.moves is not None else default_moves(gains, spec.random_moves, spec.seed)
         check_setpoint(gains, np.array([v for m in moves for v in m]))
-        tmins = min_times(p, sorted(set(moves) | {(0.0, a) for a, _ in moves if a != 0.0}))
+        tbar = Progress("T_min", enabled=spec.progress, unit="moves") if progress is None else None
+        try:
+            tmins = min_times(p, sorted(set(moves) | {(0.0, a) for a, _ in moves if a != 0.0}), progress=tbar)
+        finally:
+            if tbar is not None:
+                tbar.close()
         alpha = min(float(b["certificate"]["decay_rate"]) for b in gains["bands"])
         runs_of = [(m, move_scenario(spec, m, tmins[m], tmins.get((0.0, m[0])), d, alpha)) for d in spec.dither
                    for m in moves]
@@ -1402,7 +1425,7 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         tm = tmins[(a, sp)] if tracking else None
         # E is certified for the design model at nominal parameters: the tolerance samples' feed-forward
         # mismatch is a disturbance the certificate does not bound (DESIGN §8), so their e'Pe is reported only
-        fails = _judge(m, crit, tm, on_E=spec.include_nominal and k == 0)
+        fails = _judge(m, crit, tm, on_E=spec.include_nominal and k == 0, dither=d)
         runs.append(RunRecord(k, sp, d, fr, m, not fails, fails, a, tm))
     envs = tuple(_envelope_from(e, g.scenario.final_setpoint, bool(g.scenario.dither),
                                 mv[0] if tracking else None)
@@ -1441,7 +1464,7 @@ def _undeclared_runs(p: Params, gains: Mapping, spec: VerifySpec, tmins: Mapping
                      declared_payload=nominal)
         res = simulate(p, gains, sc)
         m = res.metrics
-        fails = _judge(m, crit, tmins[move])
+        fails = _judge(m, crit, tmins[move], dither=bool(spec.dither[0]))
         out.append({"mounted_kg": mounted, "declared_kg": nominal, "start_deg": 0.0,
                     "setpoint_deg": math.degrees(move[1]), "dither": bool(spec.dither[0]), "t_min": tmins[move],
                     "settling_ratio": _json_safe(m.settling_time / tmins[move]), "metrics": m.to_dict(),

@@ -246,3 +246,15 @@ def test_cli_verify_of_a_tracking_file_takes_moves(tmp_path, tracking_design):
     assert [round(r["start_deg"]) for r in rep["runs"]] == [0, -45]
     bad = _cli("verify", str(g), "--moves", "10:10")
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "FROM:TO" in bad.stderr
+
+
+def test_the_steady_state_error_is_judged_with_the_vibration_signal_on_only(gdoc):
+    rep = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=0, dither=(True, False),
+                                 max_steady_state_error=1e-12))
+    on = [r for r in rep.runs if r.dither][0]
+    off = [r for r in rep.runs if not r.dither][0]
+    assert any("|sse|" in f for f in on.failures)
+    assert not any("|sse|" in f for f in off.failures) and abs(off.metrics.steady_state_error) > 1e-12
+    strict = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=0, dither=(False,),
+                                    max_steady_state_error=1e-12, sse_with_vibration_only=False))
+    assert any("|sse|" in f for f in strict.runs[0].failures)
