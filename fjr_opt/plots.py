@@ -75,8 +75,13 @@ def plot_result(result, path) -> Path:
 
 
 def render_result(result, fmt: str = "png") -> bytes:
-    """The figure of :func:`plot_result` as file content (``fmt``: png, pdf or svg)."""
-    fig, ax = _figure(4)
+    """The figure of :func:`plot_result` as file content (``fmt``: png, pdf or svg).
+
+    A tracking run has a fifth panel: ``e^T P e`` against the boundary of the
+    certified ellipsoid ``E``.
+    """
+    levels = result.info.get("levels")
+    fig, ax = _figure(4 if levels is None else 5)
     t = result.t
     m = result.metrics
     ax[0].plot(t, np.degrees(result.theta_d), "k--", lw=1, label="theta_d")
@@ -105,6 +110,11 @@ def render_result(result, fmt: str = "png") -> bytes:
     ax[3].set_ylabel("h_i")
     ax[3].set_ylim(-0.05, 1.05)
     ax[3].legend(loc="upper right", fontsize=7, ncol=2)
+    if levels is not None:
+        ax[4].semilogy(tk, np.maximum(levels, 1e-6), lw=1, label="e'Pe")
+        ax[4].axhline(1.0, color="r", ls="--", lw=1, label="boundary of E")
+        ax[4].set_ylabel("e'Pe")
+        ax[4].legend(loc="best", fontsize=8)
     ax[-1].set_xlabel("t [s]")
     return _render(fig, fmt)
 

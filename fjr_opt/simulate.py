@@ -638,11 +638,14 @@ class SimResult:
         (``V``, ``V_ctrl``, ``i_a_peak``, ``h_*`` and the reference) are empty.
         The reference columns are named as :data:`~fjr_opt.controller.REF_OUTPUTS`,
         except the law's integrator, ``int_e_ctrl`` (``int_e`` is the plant's
-        state).
+        state). A tracking run ends with ``ePe``, ``e^T P e`` at each sample
+        (:func:`error_levels`).
         """
+        levels = self.info.get("levels")
         head = (["t", "theta_d"] + list(STATES) + ["V", "V_ctrl", "i_a_peak"]
                 + [f"h[{lab}]" for lab in self.rule_labels]
-                + [f"{r}_ctrl" if r in STATES else r for r in REF_OUTPUTS])
+                + [f"{r}_ctrl" if r in STATES else r for r in REF_OUTPUTS]
+                + (["ePe"] if levels is not None else []))
         n = len(self.V)
         buf = io.StringIO()
         w = csv.writer(buf)
@@ -651,8 +654,9 @@ class SimResult:
             row = [self.t[k], self.theta_d[k], *self.x[k]]
             if k < n:
                 row += [self.V[k], self.V_ctrl[k], self.ia_peak[k], *self.h[k], *self.ref[k]]
+                row += [levels[k]] if levels is not None else []
             else:
-                row += [""] * (3 + self.h.shape[1] + self.ref.shape[1])
+                row += [""] * (3 + self.h.shape[1] + self.ref.shape[1] + (levels is not None))
             w.writerow([f"{v:.10g}" if isinstance(v, (float, np.floating)) else v for v in row])
         return buf.getvalue()
 

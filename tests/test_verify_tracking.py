@@ -258,3 +258,18 @@ def test_the_steady_state_error_is_judged_with_the_vibration_signal_on_only(gdoc
     strict = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=0, dither=(False,),
                                     max_steady_state_error=1e-12, sse_with_vibration_only=False))
     assert any("|sse|" in f for f in strict.runs[0].failures)
+
+
+def test_simulate_csv_and_figure_of_a_tracking_run_carry_e_P_e(gdoc, params, tmp_path):
+    import csv
+
+    from fjr_opt.plots import render_result
+
+    res = simulate(params, gdoc, Scenario(setpoint=D(30), duration=4.0, dither=True))
+    rows = list(csv.reader(res.to_csv(tmp_path / "run.csv").open()))
+    assert rows[0][-1] == "ePe"
+    col = np.array([float(r[-1]) for r in rows[1:-1]])
+    assert np.allclose(col, res.info["levels"], rtol=1e-9, atol=1e-15) and rows[-1][-1] == ""
+    assert col.max() == pytest.approx(res.metrics.max_level, rel=1e-9)
+    png = render_result(res)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
