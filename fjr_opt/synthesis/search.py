@@ -187,6 +187,31 @@ def _extract_h(S: np.ndarray, sol: Solution) -> np.ndarray | None:
     return _gains(S, sol.X, sol.N)[1]
 
 
+def rechecked(prep: Prepared, search: Search, P, K):
+    """The independent re-check of a search's answer: ``(alpha, Certificate, report)``.
+
+    The decay rate is the search's (polished) one; if that fails the re-check
+    in a ``"max"`` search, the rate the solver solved at is checked instead.
+
+    Raises
+    ------
+    CertificateError
+        The answer fails the re-check.
+    """
+    sol, alpha = search.solution, search.decay_rate
+    cert = certificate_of(prep, sol, P, K, alpha)
+    report = check_certificate(cert, raise_on_failure=False)
+    if not report.ok and prep.spec.decay == "max" and alpha > sol.alpha:
+        # the polished decay rate failed the re-check: fall back to the solved one
+        alpha = sol.alpha
+        cert = certificate_of(prep, sol, P, K, alpha)
+        report = check_certificate(cert, raise_on_failure=False)
+    if not report.ok:
+        raise CertificateError("the solver's answer failed the independent certificate check: "
+                               + "; ".join(report.failures[:5]))
+    return alpha, cert, report
+
+
 def certificate_of(prep: Prepared, sol: Solution, P, K, alpha) -> Certificate:
     """The certificate a solution claims at decay rate ``alpha``, for the independent re-check."""
     vs, d = prep.vs, prep.data
@@ -497,19 +522,10 @@ def synthesize_once(ts_or_params: TSModel | Params, spec: DesignSpec = DesignSpe
     t_search = time.perf_counter() - t1
     if search.solution is None:
         raise _not_certifiable(prep, search, prob, diagnose=_diagnose)
-    sol, alpha = search.solution, search.decay_rate
+    sol = search.solution
     P, K = extract(S, sol)
-    cert = certificate_of(prep, sol, P, K, alpha)
     t2 = time.perf_counter()
-    report = check_certificate(cert, raise_on_failure=False)
-    if not report.ok and spec.decay == "max" and alpha > sol.alpha:
-        # the polished decay rate failed the re-check: fall back to the solved one
-        alpha = sol.alpha
-        cert = certificate_of(prep, sol, P, K, alpha)
-        report = check_certificate(cert, raise_on_failure=False)
-    if not report.ok:
-        raise CertificateError("the solver's answer failed the independent certificate check: "
-                               + "; ".join(report.failures[:5]))
+    alpha, cert, report = rechecked(prep, search, P, K)
     t_check = time.perf_counter() - t2
     t3 = time.perf_counter()
     ff = feedforward_table(prep.ts.p, prep.vs.region.setpoints)

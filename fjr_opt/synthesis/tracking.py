@@ -76,7 +76,7 @@ from ..plant import PARAM_NAMES, param_dict, param_vector
 from ..reference import MoveTable, enforce_family, size_moves
 from ..robust import Uncertain, lumped_values, parameter_box, synthetic_parameters
 from .problem import Budget, CurrentBound, Prepared, Problem, ProblemData, Solution, disk_radius
-from .search import certificate_of, extract, find
+from .search import certificate_of, extract, find, rechecked
 from .tube import rest_offsets, tolerance_corners
 from .vertices import assemble_vertices
 
@@ -339,17 +339,9 @@ def _band(sh: _Shared, band: tuple[float, float], progress, guess: float | None 
     prep, prob, search = solve(axes, "measurement tube")
     P, K = extract(prep.data.S, search.solution)
     timing["search"] = time.perf_counter() - t2
-    sol, alpha = search.solution, search.decay_rate
-    cert = certificate_of(prep, sol, P, K, alpha)
+    sol = search.solution
     t5 = time.perf_counter()
-    report = check_certificate(cert, raise_on_failure=False)
-    if not report.ok and spec.decay == "max" and alpha > sol.alpha:
-        alpha = sol.alpha
-        cert = certificate_of(prep, sol, P, K, alpha)
-        report = check_certificate(cert, raise_on_failure=False)
-    if not report.ok:
-        raise CertificateError("the solver's answer failed the independent certificate check: "
-                               + "; ".join(report.failures[:5]))
+    alpha, cert, report = rechecked(prep, search, P, K)
     timing["certificate"] = time.perf_counter() - t5
     solves = list(prob.solves)
     solver = {
