@@ -604,9 +604,10 @@ def _register_simulate_verify(sub) -> None:
                          "their records would not fit in half the available memory")
     sp.add_argument("--seed", type=_nonneg_int, default=0, metavar="S", help="sampler seed, >= 0 (default 0)")
     sp.add_argument("--setpoints", type=_deg_list, default=None, metavar="DEG,...",
-                    help="set-point law: steps from rest at 0, e.g. -45,45 (default: those of the paper's 45, "
-                         "120 and 150 that lie in the gain file's certified setpoint range; if none does, the end "
-                         "of the range farthest from 0); tracking law: moves from rest at 0 to each and back")
+                    help="set-point law: steps from rest at 0, e.g. -45,45 (default: the steps the design was "
+                         "made for; a file without them: those of the paper's 45, 120 and 150 that lie in its "
+                         "certified setpoint range, else the end of the range farthest from 0); tracking law: "
+                         "moves from rest at 0 to each and back")
     sp.add_argument("--moves", type=_move_list, default=None, metavar="FROM:TO,...",
                     help="tracking law: moves from rest at FROM to TO (deg), e.g. 0:150,150:-150,30:33 (default: "
                          "the gain file's own moves, rest at 0 to +-45, +-120, +-150 deg and back as far as its "

@@ -145,9 +145,13 @@ PAPER_SETPOINTS: tuple[float, ...] = (math.radians(45.0), math.radians(120.0), m
 
 
 def default_setpoints(gainfile_or_dict) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """The paper's setpoints that lie in a gain file's setpoint range, and those that do not.
+    """A set-point gain file's default verification steps (from rest at 0), and the paper's left out.
 
-    If none lies in the range, the range's end farthest from 0 is used.
+    The steps the design was made for (the gain file's ``spec.steps``, those
+    in its setpoint range): the file's own moves, on any robot. A file
+    without them gets the paper's setpoints that lie in its range, and the
+    others are returned as left out; if none lies in the range, the range's
+    end farthest from 0 is used.
 
     Returns
     -------
@@ -155,11 +159,16 @@ def default_setpoints(gainfile_or_dict) -> tuple[tuple[float, ...], tuple[float,
     """
     gains = load_gains(gainfile_or_dict) if isinstance(gainfile_or_dict, (str, Path)) else gainfile_or_dict
     lo, hi = setpoint_range(gains)
+    steps = (gains.get("spec") or {}).get("steps") or ()
+    own = tuple(dict.fromkeys(float(v) for v in steps if v != 0 and lo - 1e-12 <= float(v) <= hi + 1e-12))
+    if own:
+        return tuple(sorted(own, key=lambda v: (abs(v), -v))), ()
     inside = tuple(s for s in PAPER_SETPOINTS if lo - 1e-12 <= s <= hi + 1e-12)
     outside = tuple(s for s in PAPER_SETPOINTS if s not in inside)
     if not inside:
         inside = (hi if abs(hi) >= abs(lo) else lo,)
     return inside, outside
+
 
 def default_moves(gains: Mapping, random_moves: int = 4, seed: int = 0) -> tuple[tuple[float, float], ...]:
     """A tracking gain file's default verification moves (rad): its own, then random pairs.

@@ -273,3 +273,13 @@ def test_simulate_csv_and_figure_of_a_tracking_run_carry_e_P_e(gdoc, params, tmp
     assert col.max() == pytest.approx(res.metrics.max_level, rel=1e-9)
     png = render_result(res)
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_set_point_file_is_verified_on_its_own_design_steps():
+    from fjr_opt.verify import PAPER_SETPOINTS, default_setpoints
+
+    doc = {"setpoints": [D(-45), D(45)], "spec": {"steps": [D(45), D(-45), D(30)]}}
+    assert default_setpoints(doc) == ((D(30), D(45), D(-45)), ())
+    # without design steps: the paper's that lie in the range, the others named as left out
+    doc = {"setpoints": [D(-130), D(130)], "spec": {"steps": []}}
+    assert default_setpoints(doc) == ((PAPER_SETPOINTS[0], PAPER_SETPOINTS[1]), (PAPER_SETPOINTS[2],))

@@ -75,24 +75,7 @@ def mat_variables(gains: Mapping) -> dict[str, object]:
     labels = [lab for labs, _ in f["rules"] for lab in labs]
     out: dict[str, object] = {
         "layout": MAT_LAYOUT,
-        "format": f["format"],
-        "checksum": f["checksum"],
-        "certificate_status": f["certificate_status"],
-        "law": f["law"],
-        "states": _cell(f["states"]),
-        "state_units": _cell(f["state_units"]),
-        "inputs": _cell(f["inputs"]),
-        "cstate_names": _cell(f["cstate"]),
-        "sample_time": f["sample_time"],
-        "voltage_limit": f["voltage_limit"],
-        "current_limit": f["current_limit"],
-        "setpoints": _row(f["setpoints"]),
-        "encoder_counts": f["encoder_counts"],
-        "velocity_filter_cutoff": f["velocity_filter_cutoff"],
-        "velocity_filter_a": f["velocity_filter_a"],
-        "dither_frequency": f["dither_frequency"],
-        "dither_amplitude_pp": f["dither_amplitude_pp"],
-        "dither_waveform": f["dither_waveform"],
+        **_shared_variables(f),
         "integrator_preset": f["integrator_preset"],
         "premise_name": _cell([p["name"] for p in prem]),
         "premise_min": _row([p["min"] for p in prem]),
@@ -122,6 +105,30 @@ def _objects(items) -> np.ndarray:
     for k, v in enumerate(items):
         arr[0, k] = v
     return arr
+
+
+def _shared_variables(f: dict) -> dict:
+    """The variables both laws' files have, from :func:`flat_content`."""
+    return {
+        "format": f["format"],
+        "checksum": f["checksum"],
+        "certificate_status": f["certificate_status"],
+        "law": f["law"],
+        "states": _cell(f["states"]),
+        "state_units": _cell(f["state_units"]),
+        "inputs": _cell(f["inputs"]),
+        "cstate_names": _cell(f["cstate"]),
+        "sample_time": f["sample_time"],
+        "voltage_limit": f["voltage_limit"],
+        "current_limit": f["current_limit"],
+        "setpoints": _row(f["setpoints"]),
+        "encoder_counts": f["encoder_counts"],
+        "velocity_filter_cutoff": f["velocity_filter_cutoff"],
+        "velocity_filter_a": f["velocity_filter_a"],
+        "dither_frequency": f["dither_frequency"],
+        "dither_amplitude_pp": f["dither_amplitude_pp"],
+        "dither_waveform": f["dither_waveform"],
+    }
 
 
 def _tracking_variables(gains: Mapping) -> dict[str, object]:
@@ -154,25 +161,8 @@ def _tracking_variables(gains: Mapping) -> dict[str, object]:
     return {
         "layout": MAT_TRACKING_LAYOUT,
         "kind": f["kind"],
-        "format": f["format"],
-        "checksum": f["checksum"],
-        "certificate_status": f["certificate_status"],
-        "law": f["law"],
-        "states": _cell(f["states"]),
-        "state_units": _cell(f["state_units"]),
-        "inputs": _cell(f["inputs"]),
-        "cstate_names": _cell(f["cstate"]),
+        **_shared_variables(f),
         "ref_names": _cell(f["ref"]),
-        "sample_time": f["sample_time"],
-        "voltage_limit": f["voltage_limit"],
-        "current_limit": f["current_limit"],
-        "setpoints": _row(f["setpoints"]),
-        "encoder_counts": f["encoder_counts"],
-        "velocity_filter_cutoff": f["velocity_filter_cutoff"],
-        "velocity_filter_a": f["velocity_filter_a"],
-        "dither_frequency": f["dither_frequency"],
-        "dither_amplitude_pp": f["dither_amplitude_pp"],
-        "dither_waveform": f["dither_waveform"],
         "feedback_budget": f["feedback_budget"],
         "feedforward_budget": _row([float("nan") if v is None else v for v in (f["v_budget"], f["i_budget"])]),
         "payload_range": _row(f["payload_range"]),
