@@ -258,6 +258,10 @@ def move_scenario(spec: VerifySpec, move: tuple[float, float], t_min: float, t_m
     else:
         t1 = spec.settling_ratio * float(t_min_first) + MOVE_MARGIN
         prof = ((0.0, a), (t1, b))
+    if spec.duration is not None and spec.duration <= t1 + 1.0:
+        raise SimulationError(f"duration: {spec.duration:g} s is too short for the move {math.degrees(a):g} -> "
+                              f"{math.degrees(b):g} deg, whose target is sent at {t1:.3g} s (after the move from "
+                              f"0 to its start); give more than {t1 + 1.0:.3g} s, or leave --duration out")
     return spec.scenario(prof, dither, spec.duration if spec.duration is not None else t1 + tail)
 
 

@@ -283,3 +283,10 @@ def test_a_set_point_file_is_verified_on_its_own_design_steps():
     # without design steps: the paper's that lie in the range, the others named as left out
     doc = {"setpoints": [D(-130), D(130)], "spec": {"steps": []}}
     assert default_setpoints(doc) == ((PAPER_SETPOINTS[0], PAPER_SETPOINTS[1]), (PAPER_SETPOINTS[2],))
+
+
+def test_a_duration_too_short_for_a_moves_start_is_refused(gdoc):
+    from fjr_opt.errors import SimulationError
+
+    with pytest.raises(SimulationError, match="too short for the move 45 -> 0"):
+        verify(gdoc, _run_args(gdoc, moves=((D(45), 0.0),), samples=0, duration=2.0))
