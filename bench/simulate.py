@@ -361,9 +361,9 @@ def main(argv=None) -> int:
           f"{1e3 * build_ct:.0f} ms; accuracy against each move's own CVODES run")
     for m in moves.values():
         print("  " + m["note"])
-    print(f"  simulate()'s set-up includes finding the compiled engine by a hash of the whole gain document "
-          f"({len(json.dumps(tdoc)) / 1e3:.0f} kB of JSON here): {1e3 * T[KEY_ROW]:.2f} ms per call, timed in the "
-          f"same rounds")
+    print(f"  simulate()'s set-up includes finding the compiled engine by a hash of the fields the law reads "
+          f"(of a {len(json.dumps(tdoc)) / 1e3:.0f} kB gain document here): {1e3 * T[KEY_ROW]:.2f} ms per call, "
+          f"timed in the same rounds")
     for deg in TRACKING_MOVES:
         key = f"{deg:g} deg: "
         f = T.get(key + "simulate(), JIT", T[key + "simulate(), VM"])

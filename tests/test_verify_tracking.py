@@ -290,3 +290,22 @@ def test_a_duration_too_short_for_a_moves_start_is_refused(gdoc):
 
     with pytest.raises(SimulationError, match="too short for the move 45 -> 0"):
         verify(gdoc, _run_args(gdoc, moves=((D(45), 0.0),), samples=0, duration=2.0))
+
+
+def test_the_engine_key_follows_what_the_law_reads_only(gdoc):
+    import copy
+
+    from fjr_opt import simulate as sim
+
+    k = sim._gains_key(gdoc)
+    same = copy.deepcopy(gdoc)
+    same["bands"][0]["certificate"]["decay_rate"] += 1.0  # not read by the law
+    same["created"] = "another day"
+    assert sim._gains_key(same) == k
+    edited = copy.deepcopy(gdoc)
+    edited["bands"][0]["rules"][0]["K"][0] += 1e-12  # read by the law: a new engine
+    assert sim._gains_key(edited) != k
+    table = copy.deepcopy(gdoc)
+    name = sorted(table["tracking"]["move_tables"])[0]
+    table["tracking"]["move_tables"][name][0]["T_a"][0][0] *= 1.0 + 1e-15
+    assert sim._gains_key(table) != k
