@@ -213,3 +213,14 @@ def test_the_reference_budget_holds_between_the_sizing_grid(tracking_design):
     for pair in law.tables.values():
         for t in pair:
             assert isinstance(t, MoveTable) and t.checked_moves > 0 and t.v_peak <= law.v_budget
+
+
+def test_the_move_tables_hold_the_certificates_denser_grid_at_another_feedback_budget(params):
+    """At 4.5 V of feedback the tables sized on the synthesis' grid broke the budget on the re-check's."""
+    from fjr_opt.certificate import check_reference_budget
+    from fjr_opt.gainfile import gains_to_dict
+
+    td = synthesize_tracking(params, DesignSpec(law="tracking", payload_bands=1, feedback_budget=4.5))
+    rep = check_reference_budget(gains_to_dict(td), raise_on_failure=False)
+    assert rep.ok, rep.failures
+    assert rep.values["V_ff max"] <= 24.0 - 4.5

@@ -73,7 +73,7 @@ from ..errors import CertificateError, DesignSpecError, InfeasibleError, ModelEr
 from ..fuzzy import Premise, Region, gravity_quotient, sector_bounds, spring_quotient
 from ..params import Params
 from ..plant import PARAM_NAMES, param_dict, param_vector
-from ..reference import MoveTable, enforce_family, size_moves
+from ..reference import MoveTable, enforce_family, family_peaks, size_moves
 from ..robust import Uncertain, lumped_values, parameter_box, synthetic_parameters
 from .problem import Budget, CurrentBound, Prepared, Problem, ProblemData, Solution, disk_radius
 from .search import certificate_of, extract, find, rechecked
@@ -193,10 +193,18 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
 
     def tables_of(name):
         """The (payload lo, payload hi) tables of one friction set."""
+        one = {name: frictions[name]}
         pair = size_moves(p_nom, setpoints, v_chk, i_chk, cases=[(frictions[name], m) for m in payload_range])
         # the law interpolates between nodes and payloads: slow the nodes where that breaks the budget
-        return enforce_family(p_nom, setpoints, {name: frictions[name]}, {name: tuple(pair)}, payload_range,
-                              v_chk, i_chk)[name]
+        pair = enforce_family(p_nom, setpoints, one, {name: tuple(pair)}, payload_range, v_chk, i_chk)[name]
+        # the certificate re-checks on a denser grid (family_peaks' own): where that finds a move over the
+        # budget itself (seen at feedback budgets of 4.5 and 5 V on the paper's robot: 20 V > 19.5 V on
+        # a 7 deg move near the range's end), slow the tables on that grid too
+        peak = family_peaks(p_nom, setpoints, one, {name: pair}, payload_range)
+        if peak["V"] > v_ff or peak["i"] > i_ff:
+            pair = enforce_family(p_nom, setpoints, one, {name: pair}, payload_range, v_chk, i_chk,
+                                  theta_points=25, size_points=33, n_time=240)[name]
+        return pair
 
     try:
         tables = dict(zip(FRICTION_SETS, _parallel(tables_of, FRICTION_SETS)))
