@@ -971,7 +971,8 @@ def check_reference_budget(doc: Mapping, *, raise_on_failure: bool = True) -> Cl
     The move tables are evaluated, with the durations the law computes
     (interpolated between the nodes and the payload range's two ends), on a
     grid of moves between two angles of the setpoint range that is denser
-    than the one the synthesis sized them on (:func:`fjr_opt.reference.family_peaks`:
+    than the one the synthesis sized them on (the synthesis evaluates it as well and slows the
+    tables where it breaks the budget) (:func:`fjr_opt.reference.family_peaks`:
     25 start angles, 32 step sizes, both directions, 3 payloads, 240 time
     points, each friction set), through the same flatness inverse the law
     runs. The claim holds when ``|V_ff| <= v_budget`` and ``|i_ff| <= i_budget``
