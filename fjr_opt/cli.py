@@ -463,6 +463,9 @@ def _cmd_simulate(args) -> int:
             ("peak |V| (applied)", f"{m.peak_V:.2f} V"), ("peak |V_ctrl| (law)", f"{m.peak_V_ctrl:.2f} V"),
             ("peak |i_a|", f"{m.peak_current:.3f} A"), ("ISE", f"{m.ise:.4g} rad^2 s"),
             ("diverged", f"yes, at t = {m.diverged_at:.3f} s" if m.diverged else "no")]
+    if m.max_level is not None:
+        rows.append(("max e'Pe", f"{m.max_level:.4g} (the run {'stays in' if m.max_level <= 1 else 'leaves'} "
+                                 f"the certified ellipsoid E, e'Pe <= 1)"))
     w = max(len(r[0]) for r in rows)
     for k, v in rows:
         print(f"  {k.ljust(w)}  {v}")

@@ -246,6 +246,10 @@ def test_cli_verify_of_a_tracking_file_takes_moves(tmp_path, tracking_design):
     assert [round(r["start_deg"]) for r in rep["runs"]] == [0, -45]
     bad = _cli("verify", str(g), "--moves", "10:10")
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "FROM:TO" in bad.stderr
+    sim = _cli("simulate", str(g), "--setpoint", "30", "--duration", "6")
+    assert sim.returncode == 0, sim.stderr
+    line = [ln for ln in sim.stdout.splitlines() if "max e'Pe" in ln][0]
+    assert "stays in the certified ellipsoid" in line and 0 < float(line.split()[2]) <= 1
 
 
 def test_the_steady_state_error_is_judged_with_the_vibration_signal_on_only(gdoc):
