@@ -179,12 +179,15 @@ def default_moves(gains: Mapping, random_moves: int = 4, seed: int = 0) -> tuple
     ``random_moves`` setpoint pairs drawn uniformly in the range by a
     generator seeded with ``seed``: the first half small steps (a random
     start, a step of 1 to 10 deg in a random direction that stays in the
-    range), the rest two independent setpoints.
+    range), the rest two independent setpoints. A range narrower than two
+    degrees gets no random moves.
     """
     lo, hi = setpoint_range(gains)
     moves = [tuple(float(v) for v in m) for m in gains["tracking"]["moves"]]
     rng = np.random.default_rng([int(seed), 0x6D6F7665])  # "move": independent of the parameter sampler
     n_small = (random_moves + 1) // 2
+    if hi - lo < 2.0 * SMALL_MOVE[0]:  # a range too narrow for a random move of at least 1 deg
+        return tuple(moves)
     for k in range(random_moves):
         while True:
             a = float(rng.uniform(lo, hi))

@@ -313,3 +313,12 @@ def test_the_engine_key_follows_what_the_law_reads_only(gdoc):
     name = sorted(table["tracking"]["move_tables"])[0]
     table["tracking"]["move_tables"][name][0]["T_a"][0][0] *= 1.0 + 1e-15
     assert sim._gains_key(table) != k
+
+
+def test_a_range_too_narrow_for_random_moves_gets_the_files_own_only(tracking_doc):
+    import copy
+
+    doc = copy.deepcopy(tracking_doc)
+    doc["setpoints"] = [D(-0.5), D(0.5)]
+    doc["tracking"]["moves"] = [[0.0, D(0.5)], [D(0.5), 0.0]]
+    assert default_moves(doc, 4, seed=0) == ((0.0, D(0.5)), (D(0.5), 0.0))
