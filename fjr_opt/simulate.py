@@ -139,6 +139,7 @@ __all__ = [
     "jit_available",
     "compute_metrics",
     "error_levels",
+    "band_floor",
     "BAND_FLOOR_COUNTS",
     "resolve_friction",
     "DIVERGENCE_BOUNDS",
@@ -520,6 +521,11 @@ def compute_metrics(t: np.ndarray, theta_d: np.ndarray, x: np.ndarray, V: np.nda
     last = t >= t[-1] - window - 1e-12
     sse = float(np.mean(e[last]))
     return Metrics(step, settle, over, sse, peak_V, peak_Vc, peak_i, ise, False, None)
+
+
+def band_floor(encoder_counts: float) -> float:
+    """The smallest settling band (rad): :data:`BAND_FLOOR_COUNTS` counts of the encoder (0 if ideal)."""
+    return BAND_FLOOR_COUNTS * 2.0 * math.pi / encoder_counts if encoder_counts > 0 else 0.0
 
 
 def error_levels(gains: Mapping, x: np.ndarray, ref: np.ndarray) -> np.ndarray | None:
@@ -1359,7 +1365,7 @@ def _result(prep: _Prepared, scenario: Scenario, X: np.ndarray, Y: np.ndarray, m
     V, Vc, ipk = Y[0], Y[1], Y[2]
     h = Y[3:-nr].T
     ref = Y[-nr:].T
-    floor = BAND_FLOOR_COUNTS * 2.0 * math.pi / prep.counts if prep.counts > 0 else 0.0
+    floor = band_floor(prep.counts)
     m = compute_metrics(prep.t, prep.theta_d, x, V, Vc, ipk, prep.step_time, band_floor=floor)
     levels = error_levels(prep.gains, x, ref)
     if levels is not None:

@@ -101,7 +101,7 @@ from .errors import FjrError, GainFileError, NumericalError, ParameterError, Sim
 from .gainfile import validate_law
 from .params import Params, load_params, params_from_text
 from .plant import PARAM_NAMES
-from .simulate import BAND_FLOOR_COUNTS, Metrics, Scenario, available_memory, crosscheck, format_bytes, resolve_friction, step_for
+from .simulate import BAND_FLOOR_COUNTS, Metrics, Scenario, available_memory, band_floor, crosscheck, format_bytes, resolve_friction, step_for
 
 __all__ = [
     "PAPER_SETPOINTS",
@@ -507,10 +507,9 @@ class VerifySpec:
             "max_current": float(self.max_current if self.max_current is not None else gains["current_limit"]),
         }
         if tracking:
-            counts = float(gains["estimator"]["encoder_counts"])
             c |= {"settling_ratio": self.settling_ratio, "max_level": self.max_level,
                   "sse_with_vibration_only": self.sse_with_vibration_only,
-                  "overshoot_floor": BAND_FLOOR_COUNTS * 2 * math.pi / counts if counts > 0 else 0.0}
+                  "overshoot_floor": band_floor(float(gains["estimator"]["encoder_counts"]))}
         else:
             c["max_settling_time"] = self.max_settling_time
         return c
@@ -1378,7 +1377,7 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         finally:
             if tbar is not None:
                 tbar.close()
-        alpha = min(float(b["certificate"]["decay_rate"]) for b in gains["bands"])
+        alpha = _least_decay_rate(gains)
         runs_of = [(m, move_scenario(spec, m, tmins[m], tmins.get((0.0, m[0])), d, alpha)) for d in spec.dither
                    for m in moves]
     else:
@@ -1456,6 +1455,11 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
     )
 
 
+def _least_decay_rate(gains: Mapping) -> float:
+    """The least certified decay rate over a tracking file's payload bands (1/s)."""
+    return min(float(b["certificate"]["decay_rate"]) for b in gains["bands"])
+
+
 def _undeclared_runs(p: Params, gains: Mapping, spec: VerifySpec, tmins: Mapping, crit: Mapping) -> tuple:
     """The robustness row: a payload mounted but not declared (not part of the verdict).
 
@@ -1475,7 +1479,7 @@ def _undeclared_runs(p: Params, gains: Mapping, spec: VerifySpec, tmins: Mapping
     for mounted in (lo_m, hi_m):
         if abs(mounted - nominal) < 1e-12:
             continue
-        alpha = min(float(b["certificate"]["decay_rate"]) for b in gains["bands"])
+        alpha = _least_decay_rate(gains)
         sc = replace(move_scenario(spec, move, tmins[move], None, spec.dither[0], alpha), payload=mounted,
                      declared_payload=nominal)
         res = simulate(p, gains, sc)

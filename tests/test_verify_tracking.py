@@ -31,7 +31,7 @@ from fjr_opt.verify import (
 D = math.radians
 
 
-def _run_args(doc, **kw):
+def _run_args(**kw):
     spec = dict(samples=1, dither=(False,), random_moves=0, crosscheck=False, check_certificate=False,
                 undeclared=False)
     spec.update(kw)
@@ -67,7 +67,7 @@ def test_default_moves_are_the_files_own_then_seeded_random_pairs_small_first(tr
     assert any(abs(b) < 1e-12 and abs(a + D(150)) < 1e-9 for a, b in own)
 
 
-def test_a_move_from_elsewhere_first_reaches_its_start_then_holds_long_enough(tracking_doc):
+def test_a_move_from_elsewhere_first_reaches_its_start_then_holds_long_enough():
     spec = VerifySpec(samples=0)
     sc = move_scenario(spec, (0.0, D(45)), 1.3, None, True, 0.9)
     assert sc.setpoint == ((0.0, D(45)),)
@@ -129,7 +129,7 @@ def test_the_nominal_runs_level_is_e_P_e_along_the_run_and_inside_E(report, para
 
 
 def test_leaving_E_fails_the_nominal_run_only(gdoc):
-    rep = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=1, max_level=1e-9))
+    rep = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=1, max_level=1e-9))
     nom = [r for r in rep.runs if r.sample == 0][0]
     other = [r for r in rep.runs if r.sample != 0][0]
     assert not nom.passed and any("left the certified ellipsoid" in f for f in nom.failures)
@@ -138,7 +138,7 @@ def test_leaving_E_fails_the_nominal_run_only(gdoc):
 
 
 def test_settling_beyond_the_ratio_of_T_min_fails(gdoc):
-    rep = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=0, settling_ratio=0.5))
+    rep = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=0, settling_ratio=0.5))
     (r,) = rep.runs
     assert not r.passed and any("T_min" in f for f in r.failures)
 
@@ -196,10 +196,9 @@ def test_a_small_step_holding_a_one_count_limit_cycle_settles_with_the_floor_onl
 
 
 def test_simulate_applies_the_encoder_floor_of_its_gain_file(gdoc, params):
-    tracking_doc = gdoc
     res = simulate(params, gdoc, Scenario(setpoint=D(3.0), duration=6.0, dither=False))
     assert res.info["band_floor"] == pytest.approx(
-        BAND_FLOOR_COUNTS * 2 * math.pi / tracking_doc["estimator"]["encoder_counts"])
+        BAND_FLOOR_COUNTS * 2 * math.pi / gdoc["estimator"]["encoder_counts"])
 
 
 # ---------------------------------------------------------------------------
@@ -253,13 +252,13 @@ def test_cli_verify_of_a_tracking_file_takes_moves(tmp_path, tracking_design):
 
 
 def test_the_steady_state_error_is_judged_with_the_vibration_signal_on_only(gdoc):
-    rep = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=0, dither=(True, False),
+    rep = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=0, dither=(True, False),
                                  max_steady_state_error=1e-12))
     on = [r for r in rep.runs if r.dither][0]
     off = [r for r in rep.runs if not r.dither][0]
     assert any("|sse|" in f for f in on.failures)
     assert not any("|sse|" in f for f in off.failures) and abs(off.metrics.steady_state_error) > 1e-12
-    strict = verify(gdoc, _run_args(gdoc, moves=((0.0, D(45)),), samples=0, dither=(False,),
+    strict = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=0, dither=(False,),
                                     max_steady_state_error=1e-12, sse_with_vibration_only=False))
     assert any("|sse|" in f for f in strict.runs[0].failures)
 
@@ -293,7 +292,7 @@ def test_a_duration_too_short_for_a_moves_start_is_refused(gdoc):
     from fjr_opt.errors import SimulationError
 
     with pytest.raises(SimulationError, match="too short for the move 45 -> 0"):
-        verify(gdoc, _run_args(gdoc, moves=((D(45), 0.0),), samples=0, duration=2.0))
+        verify(gdoc, _run_args(moves=((D(45), 0.0),), samples=0, duration=2.0))
 
 
 def test_the_engine_key_follows_what_the_law_reads_only(gdoc):
