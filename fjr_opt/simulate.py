@@ -449,15 +449,26 @@ class Metrics:
         return {k: clean(getattr(self, k)) for k in self.__dataclass_fields__}
 
 
-def _divergence_index(x: np.ndarray) -> int | None:
-    bad = ~np.all(np.isfinite(x), axis=1)
+def _divergence_bounds(n_states: int) -> np.ndarray:
+    """The bound of each state of :data:`fjr_opt.plant.STATES` (inf for the integrator)."""
     b = DIVERGENCE_BOUNDS
+    out = np.full(n_states, np.inf)
+    out[[0, 2]] = b["angle"]
+    out[[1, 3]] = b["speed"]
+    out[4] = b["current"]
+    return out
+
+
+def _divergence_index(x: np.ndarray) -> int | None:
+    """The first sample with a non-finite state or one beyond :data:`DIVERGENCE_BOUNDS`, or None."""
+    # one pass: NaN compares False, so a non-finite state fails "<=" like one out of bounds
+    # (an infinite integrator state too: inf <= inf holds, so it is tested for finiteness)
     with np.errstate(invalid="ignore"):
-        bad |= (np.abs(x[:, 0]) > b["angle"]) | (np.abs(x[:, 2]) > b["angle"])
-        bad |= (np.abs(x[:, 1]) > b["speed"]) | (np.abs(x[:, 3]) > b["speed"])
-        bad |= np.abs(x[:, 4]) > b["current"]
-    idx = np.flatnonzero(bad)
-    return int(idx[0]) if idx.size else None
+        ok = np.abs(x) <= _divergence_bounds(x.shape[1])
+        ok[:, 5:] &= np.isfinite(x[:, 5:])
+    if ok.all():
+        return None
+    return int(np.flatnonzero(~ok.all(axis=1))[0])
 
 
 def compute_metrics(t: np.ndarray, theta_d: np.ndarray, x: np.ndarray, V: np.ndarray,
@@ -554,10 +565,17 @@ def error_levels(gains: Mapping, x: np.ndarray, ref: np.ndarray) -> np.ndarray |
     e = np.column_stack([xs[:, 0] - ref[:, col["theta1_ref"]], xs[:, 1] - ref[:, col["dtheta1_ref"]],
                          xs[:, 2] - ref[:, col["theta2_ref"]], xs[:, 3] - ref[:, col["dtheta2_ref"]],
                          ref[:, col["int_e"]]])
-    Ps = np.array([np.asarray(b["certificate"]["P"], dtype=float) for b in gains["bands"]])
+    Ps = [np.asarray(b["certificate"]["P"], dtype=float) for b in gains["bands"]]
     with np.errstate(invalid="ignore"):
         band = np.clip(np.nan_to_num(np.rint(ref[:, col["band"]]), nan=0.0), 0, len(Ps) - 1).astype(int)
-        return np.einsum("ij,ijk,ik->i", e, Ps[band], e)
+        first = int(band[0]) if n else 0
+        if n and np.all(band == first):  # one band for the whole run (the payload is declared once)
+            return np.sum((e @ Ps[first]) * e, axis=1)
+        out = np.empty(n)
+        for k in np.unique(band):
+            m = band == k
+            out[m] = np.sum((e[m] @ Ps[int(k)]) * e[m], axis=1)
+        return out
 
 
 # ---------------------------------------------------------------------------
@@ -1290,18 +1308,28 @@ def run_memory(n: int, substeps: int, n_rules: int) -> int:
     return 8 * per_sample * (int(n) + 1)
 
 
+#: Runs whose arrays (:func:`run_memory`) need at most this many bytes are not checked against the
+#: available memory (a 20 s run of the paper's robot needs about 6 MB).
+MEMORY_UNCHECKED = 32 * 2**20
+
+
 def check_run_memory(n: int, substeps: int, n_rules: int, duration: float) -> None:
     """Refuse a run whose arrays (:func:`run_memory`) would exceed half the available memory.
+
+    Runs of at most :data:`MEMORY_UNCHECKED` bytes pass without reading the
+    system's figure (it costs a file read per run).
 
     Raises
     ------
     SimulationError
         With the estimate, the memory available and the longest duration that fits.
     """
+    need = run_memory(n, substeps, n_rules)
+    if need <= MEMORY_UNCHECKED:
+        return  # no machine this runs on lacks twice this much: skip reading the system's figure
     limit = available_memory()
     if limit is None:
         return
-    need = run_memory(n, substeps, n_rules)
     if need <= 0.5 * limit:
         return
     raise SimulationError(
