@@ -24,6 +24,15 @@ load"; ``viscous`` (motor side) is optional too (default 0). Quanser also
 multiplies the rotor inertia by eta_g; the loader does not (a reflected
 inertia is ``N^2 J``, whatever the losses).
 
+The motor-side values behind the two referred constants are kept
+(:class:`MotorSide`, ``Params.motor_side``) so that a Monte-Carlo draw can
+take each catalogue value from its own interval, as the file states them,
+rather than the product's interval (:func:`fjr_opt.verify.sample_parameters`).
+A motor-side file whose torque and back-EMF constants are the same number
+in SI units with the same interval states one constant of the motor
+(``tau = k i`` and ``e = k omega`` are one constant by the power balance
+``tau omega = e i``): a draw then takes the same value for both.
+
 Gravity ``link.gravity`` may be 0: a horizontal arm. The gravity premise of
 the TS model then drops out (:func:`fjr_opt.fuzzy.build_ts`).
 
@@ -189,6 +198,43 @@ class Motor:
 
 
 @dataclass(frozen=True)
+class MotorSide:
+    """The motor-side values behind ``K_m,out`` and ``K_b,out`` of a ``referred = "motor"`` file.
+
+    ``K_m,out = N eta_gear eta_motor k_t`` and ``K_b,out = N k_m``: the
+    referred constants' intervals are the products' (their extremes); this
+    record lets a Monte-Carlo draw take each factor from its own interval.
+
+    Attributes
+    ----------
+    torque_constant, backemf_constant : Quantity
+        ``k_t`` (N m/A) and ``k_m`` (V s/rad), motor side.
+    gear_efficiency, motor_efficiency : Quantity
+        ``eta_gear`` and ``eta_motor`` (exact 1 when the file gives none).
+    gear_ratio : float
+        ``N``.
+    """
+
+    torque_constant: Quantity
+    backemf_constant: Quantity
+    gear_efficiency: Quantity
+    motor_efficiency: Quantity
+    gear_ratio: float
+
+    @property
+    def tied(self) -> bool:
+        """True when ``k_t`` and ``k_m`` are one constant: the same SI value and the same interval."""
+        a, b = self.torque_constant, self.backemf_constant
+        return all(math.isclose(x, y, rel_tol=1e-12, abs_tol=0.0)
+                   for x, y in ((a.nominal, b.nominal), (a.lo, b.lo), (a.hi, b.hi)))
+
+    def referred(self, k_t: float, k_m: float, eta_gear: float, eta_motor: float) -> tuple[float, float]:
+        """``(K_m,out, K_b,out)`` of one set of motor-side values."""
+        n = self.gear_ratio
+        return n * eta_gear * eta_motor * k_t, n * k_m
+
+
+@dataclass(frozen=True)
 class FrictionSet:
     """Actuator Coulomb friction: smooth model (2.8) and stick-slip levels (2.7)."""
 
@@ -240,6 +286,9 @@ class Params:
     text : str
         The file's text ("" if built in code): the gain file embeds it, so
         that a gain file alone names its robot exactly.
+    motor_side : MotorSide or None
+        The motor-side values of a ``referred = "motor"`` file (None for an
+        output-side file).
     """
 
     name: str
@@ -254,6 +303,7 @@ class Params:
     sha256: str = ""
     source: str = ""
     text: str = field(default="", repr=False, compare=False)
+    motor_side: MotorSide | None = None
 
     def with_payload(self, m_p: float) -> "Params":
         """The same robot with a fixed, exactly known payload (kg)."""
@@ -307,6 +357,9 @@ def _map_quantities(p: Params, fn) -> Params:
         controller=conv(p.controller, "controller"),
         design=conv(p.design, "design"),
         backlash=fn("backlash.width", p.backlash),
+        motor_side=None if p.motor_side is None else replace(
+            p.motor_side, **{f.name: fn(f"motor_side.{f.name}", getattr(p.motor_side, f.name))
+                             for f in fields(p.motor_side) if f.name != "gear_ratio"}),
     )
 
 
@@ -516,7 +569,9 @@ def _motor(doc: Mapping) -> dict[str, Quantity]:
         km = q["torque_constant"]
         km_out = Quantity(km.nominal * N * eta.nominal * eta_m.nominal, km.lo * N * eta.lo * eta_m.lo,
                           km.hi * N * eta.hi * eta_m.hi, km.unit, km.assumed or eta.assumed or eta_m.assumed)
+        side = MotorSide(km, q["backemf_constant"], eta, eta_m, float(N))
         return {
+            "motor_side": side,
             "resistance": q["resistance"],
             "inductance": q["inductance"],
             "torque_constant": km_out,
@@ -567,6 +622,7 @@ def params_from_dict(doc: Mapping, *, source: str = "", sha256: str = "") -> Par
     link = Link(**_section(doc, "link", _SCHEMA["link"]))
     spring = Spring(**_section(doc, "spring", _SCHEMA["spring"]))
     motor_q = _motor(doc)
+    motor_side = motor_q.pop("motor_side", None)
     drive = _section(doc, "drive", _SCHEMA["drive"])
     motor = Motor(**motor_q, **drive)
     fr = doc.get("friction")
@@ -612,6 +668,7 @@ def params_from_dict(doc: Mapping, *, source: str = "", sha256: str = "") -> Par
         dither=dither,
         controller=ctrl,
         design=design,
+        motor_side=motor_side,
         backlash=backlash,
         sha256=sha256,
         source=source,

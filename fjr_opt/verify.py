@@ -6,7 +6,10 @@
    again, independently of the solver that produced it, by
    :mod:`fjr_opt.certificate` (:func:`certificate_status` is the hook).
 2. **Monte-Carlo on the lab loop**: ``N`` parameter samples, each value drawn
-   uniformly from its tolerance interval (parameter file, Tables 1–2, (3.4))
+   uniformly from its tolerance interval (parameter file, Tables 1–2, (3.4);
+   for a motor-side file each catalogue value behind the referred motor
+   constants from its own, and one draw for a torque and back-EMF constant
+   the file gives as one: :func:`sample_parameters`)
    and the payload uniformly from its range, by a seeded
    :class:`numpy.random.Generator` (the same seed gives the same samples),
    plus the nominal plant; × the setpoints (default the paper's 45°, 120°,
@@ -545,6 +548,15 @@ def sample_parameters(params: Params, n: int, seed: int | np.random.Generator = 
                       payload: float | None = None) -> list[dict[str, float]]:
     """``n`` parameter samples, uniform in each tolerance interval and the payload range.
 
+    A motor-side file (``referred = "motor"``) states the referred constants
+    as products: ``K_m,out = N eta_gear eta_motor k_t``, ``K_b,out = N k_m``.
+    Each factor is then drawn from its own interval, as the file gives it
+    (the product's own interval, where every factor sits at the same end at
+    once, is its extreme, not its spread), and where ``k_t`` and ``k_m`` are
+    one constant (the same SI value and interval,
+    :attr:`fjr_opt.params.MotorSide.tied`) both take one draw: a motor
+    whose torque constant is 12 % low has a back-EMF constant 12 % low.
+
     One uniform number is drawn for every candidate parameter in a fixed order
     (:data:`fjr_opt.plant.PARAM_NAMES`, then each friction set's fields), so a
     seed gives the same samples whichever parameters are uncertain; only the
@@ -567,7 +579,8 @@ def sample_parameters(params: Params, n: int, seed: int | np.random.Generator = 
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     table = _quantity_table(params)
     keys = list(table)
-    u = rng.random((int(n), len(keys)))
+    side = _motor_side(params)
+    u = rng.random((int(n), len(keys) + (len(_SIDE_FIELDS) if side is not None else 0)))
     out = []
     for row in u:
         s = {}
@@ -577,7 +590,54 @@ def sample_parameters(params: Params, n: int, seed: int | np.random.Generator = 
                 continue
             if q.hi > q.lo:
                 s[k] = float(q.lo + uk * (q.hi - q.lo))
+        if side is not None:
+            s.update(_referred_draw(params, side, row[len(keys):]))
         out.append(s)
+    return out
+
+
+#: The motor-side values a draw of a ``referred = "motor"`` file takes one by one.
+_SIDE_FIELDS = ("torque_constant", "backemf_constant", "gear_efficiency", "motor_efficiency")
+
+
+def _motor_side(params: Params):
+    """The file's :class:`~fjr_opt.params.MotorSide` if the referred constants are still made of it, else None.
+
+    A Params whose referred constants were replaced after loading (their
+    intervals no longer the products of the motor-side ones) is sampled on
+    the referred intervals.
+    """
+    side = params.motor_side
+    if side is None:
+        return None
+    m = params.motor
+    for end in ("lo", "hi", "nominal"):
+        km, kb = side.referred(*(getattr(getattr(side, f), end) for f in _SIDE_FIELDS))
+        if not (math.isclose(km, getattr(m.torque_constant, end), rel_tol=1e-9)
+                and math.isclose(kb, getattr(m.backemf_constant, end), rel_tol=1e-9)):
+            return None
+    return side
+
+
+def _referred_draw(params: Params, side, u) -> dict[str, float]:
+    """``K_m`` and ``K_b`` of one draw of the motor-side values (uniform numbers ``u``, one per field).
+
+    Each value is uniform in its own interval; a tied pair
+    (:attr:`~fjr_opt.params.MotorSide.tied`) takes ``k_t``'s draw for both.
+    """
+    v = {}
+    for f, uk in zip(_SIDE_FIELDS, u):
+        q = getattr(side, f)
+        v[f] = float(q.lo + uk * (q.hi - q.lo)) if q.hi > q.lo else float(q.nominal)
+    if side.tied:
+        v["backemf_constant"] = v["torque_constant"]
+    km, kb = side.referred(v["torque_constant"], v["backemf_constant"], v["gear_efficiency"],
+                           v["motor_efficiency"])
+    out = {}
+    if params.motor.torque_constant.uncertain:
+        out["K_m"] = km
+    if params.motor.backemf_constant.uncertain:
+        out["K_b"] = kb
     return out
 
 

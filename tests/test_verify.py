@@ -84,6 +84,86 @@ def test_sampler_respects_the_tolerances_and_is_reproducible(params):
     assert (src["m_P"].lo, src["m_P"].hi) == (0.0, 0.2)
 
 
+def _motor_side_robot(kt_tol: float, km_tol: float, eta_g_tol: float | None, eta_m_tol: float | None):
+    """A geared servo robot given motor-side (the Quanser file's structure, other catalogue numbers)."""
+    from pathlib import Path
+
+    from fjr_opt.params import params_from_text
+
+    text = (Path(__file__).parent.parent / "models" / "quanser_rotflex.toml").read_text(encoding="utf-8")
+
+    def tol(t):
+        return "" if t is None else f", tol = {t}"
+
+    repl = {
+        "torque_constant =": f'torque_constant = {{ value = 11.5, unit = "mN m/A"{tol(kt_tol)} }}',
+        "backemf_constant =": f'backemf_constant = {{ value = 11.5, unit = "mV s/rad"{tol(km_tol)} }}',
+        "gear_efficiency =": f'gear_efficiency = {{ value = 0.85, unit = "1"{tol(eta_g_tol)} }}',
+        "motor_efficiency =": f'motor_efficiency = {{ value = 0.8, unit = "1"{tol(eta_m_tol)} }}',
+        "gear_ratio =": 'gear_ratio = { value = 50.0, unit = "1" }',
+    }
+    lines = []
+    for line in text.splitlines():
+        key = next((k for k in repl if line.startswith(k)), None)
+        lines.append(repl[key] if key else line)
+    return params_from_text("\n".join(lines) + "\n", source="servo.toml")
+
+
+def test_a_motor_side_file_draws_each_catalogue_value_and_one_motor_constant():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the drive above the rating
+        tied = _motor_side_robot(0.12, 0.12, None, None)
+        apart = _motor_side_robot(0.12, 0.05, None, None)
+        product = _motor_side_robot(0.12, 0.12, 0.10, 0.05)
+    assert tied.motor_side.tied and not apart.motor_side.tied
+    km0 = 50 * 0.85 * 0.8 * 11.5e-3
+    # one constant of the motor: K_m / K_b is the efficiencies' product in every draw
+    s = sample_parameters(tied, 400, seed=3)
+    ratio = np.array([x["K_m"] / x["K_b"] for x in s])
+    assert np.allclose(ratio, 0.85 * 0.8, rtol=1e-12)
+    km = np.array([x["K_m"] for x in s]) / km0
+    assert km.min() < 0.89 and km.max() > 1.11 and 0.88 - 1e-12 <= km.min() and km.max() <= 1.12 + 1e-12
+    # two constants given apart: drawn apart
+    s = sample_parameters(apart, 400, seed=3)
+    kb = np.array([x["K_b"] for x in s]) / (50 * 11.5e-3)
+    ratio = np.array([x["K_m"] / x["K_b"] for x in s])
+    assert ratio.std() > 0.02 and 0.95 - 1e-12 <= kb.min() and kb.max() <= 1.05 + 1e-12
+    # a product of three catalogue values: each factor from its own interval, so the draw spreads as
+    # the product does (std 9.5 % here), not uniformly over the product's extreme interval (15.6 %)
+    s = sample_parameters(product, 2000, seed=3)
+    km = np.array([x["K_m"] for x in s]) / km0
+    q = product.motor.torque_constant
+    assert q.lo / km0 == pytest.approx(0.88 * 0.9 * 0.95) and q.hi / km0 == pytest.approx(1.12 * 1.1 * 1.05)
+    assert np.all((km >= q.lo / km0) & (km <= q.hi / km0))
+    assert 0.085 < km.std() < 0.105
+    assert sample_parameters(product, 3, seed=4) == sample_parameters(product, 6, seed=4)[:3]
+
+
+def test_replaced_referred_constants_are_drawn_on_their_own_interval():
+    import dataclasses
+    import warnings
+
+    from fjr_opt.params import Quantity
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        p = _motor_side_robot(0.12, 0.12, 0.10, 0.05)
+    km = Quantity(0.5, 0.4, 0.6, "N m/A")
+    q = dataclasses.replace(p, motor=dataclasses.replace(p.motor, torque_constant=km))
+    v = np.array([x["K_m"] for x in sample_parameters(q, 400, seed=1)])
+    assert v.min() < 0.41 and v.max() > 0.59 and abs(v.mean() - 0.5) < 0.01
+
+
+def test_an_output_side_file_draws_its_motor_constants_apart(params):
+    assert params.motor_side is None
+    s = sample_parameters(params, 2000, seed=5)
+    km = np.array([x["K_m"] for x in s])
+    kb = np.array([x["K_b"] for x in s])
+    assert abs(np.corrcoef(km, kb)[0, 1]) < 0.1
+
+
 def test_sampler_fixed_payload_and_friction_sets(params):
     s = sample_parameters(params, 5, seed=0, payload=0.1)
     assert all("m_P" not in x for x in s)
