@@ -851,7 +851,7 @@ def _synth_spec(args, params):
     if args.law == "tracking":
         given = [f"--{n.replace('_', '-')}" for n in ("steps", "q", "q6", "schedule_payload")
                  if getattr(args, n) not in (None, 0)]
-        given += [f"--{n.replace('_', '-')}" for n in ("robust", "no_integrator_preset") if getattr(args, n)]
+        given += [f"--{n.replace('_', '-')}" for n in ("no_integrator_preset",) if getattr(args, n)]
         if given:
             raise argparse.ArgumentTypeError(f"{', '.join(given)} belong to the set-point law: give --law setpoint "
                                              "(the tracking law, the default, moves between any setpoints of its range)")
@@ -897,6 +897,11 @@ def _tracking_summary(d, path, t_total: float) -> None:
             print(f"      error-dynamics poles: damping >= {q['min_damping_pairs_diagonal']:.3g} at the vertex "
                   f"closed loops, >= {q['min_damping_grid']:.3g} on {int(q['grid_points'])} grid points; "
                   f"|s| <= {q['max_modulus_grid']:.4g} 1/s")
+    robust = [u for u in g0.vertices.uncertain if not u.scheduled]
+    if robust:
+        print("  robust over the motor's tolerances (certified for every corner): " + ", ".join(
+            f"{u.name} in [{u.min:.4g}, {u.max:.4g}]" for u in robust)
+            + "; the link's and the spring's tolerances are measured by verify")
     print(f"  the gains of every rule are in the gain file ({len(d.bands)} x {len(g0.rules)} rules)")
     print(f"  time: synthesis {d.timing['total']:.2f} s (reference {d.timing.get('reference', 0):.2f} s), "
           f"total {t_total:.2f} s")
@@ -1121,7 +1126,8 @@ def _register_synthesize(sub) -> None:
                     help="the paper's Q6: LQ weight on int_e (with --q or the default (1, 0, 0, 0, Q6))")
     sp.add_argument("--r", type=_pos_float, metavar="R", help="LQ weight on the voltage (default 0.01 1/V^2)")
     sp.add_argument("--robust", action="store_true",
-                    help="robust over the parameter tolerances and the payload range")
+                    help="robust over the parameter tolerances and the payload range (tracking law: over "
+                         "the motor's tolerances, K_m/R, K_m K_b/R, 1/J; the payload is scheduled)")
     sp.add_argument("--payload-range", type=_float_list, metavar="LO,HI",
                     help="payload interval (kg) the design is robust over")
     sp.add_argument("--schedule-payload", type=_bands, metavar="N", default=None,

@@ -173,7 +173,10 @@ class DesignSpec:
     r : float
         LQ weight on ``u`` (1/V^2).
     robust : bool
-        Robust over the parameter tolerances and the payload range.
+        Robust over the parameter tolerances and the payload range. The
+        tracking law is robust over the motor's tolerances (the lumped
+        coefficients of :data:`fjr_opt.synthesis.tracking.ROBUST_MOTOR`);
+        its payload is scheduled either way.
     payload : (float, float), optional
         Payload interval (kg) the design is robust over; default the file's
         range when ``robust``, else the nominal payload.

@@ -224,3 +224,60 @@ def test_the_move_tables_hold_the_certificates_denser_grid_at_another_feedback_b
     rep = check_reference_budget(gains_to_dict(td), raise_on_failure=False)
     assert rep.ok, rep.failures
     assert rep.values["V_ff max"] <= 24.0 - 4.5
+
+
+# ---------------------------------------------------------------------------
+# robust over the motor's tolerances (spec.robust)
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def servo():
+    """A geared servo given motor-side with catalogue tolerances (k_t, R +-12 %), horizontal arm."""
+    import warnings
+    from pathlib import Path
+
+    from fjr_opt.params import load_params
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # its drive above the rating
+        return load_params(Path(__file__).resolve().parents[1] / "models" / "quanser_rotflex.toml")
+
+
+@pytest.fixture(scope="module")
+def robust_servo(servo):
+    spec = DesignSpec(law="tracking", payload_bands=1)
+    return (synthesize_tracking(servo, spec),
+            synthesize_tracking(servo, DesignSpec(law="tracking", payload_bands=1, robust=True)))
+
+
+def test_a_robust_tracking_design_certifies_every_corner_of_the_motors_tolerances(servo, robust_servo):
+    from fjr_opt.robust import lumped_intervals, parameter_box
+    from fjr_opt.synthesis.tracking import ROBUST_MOTOR
+
+    nominal, robust = robust_servo
+    g = robust.bands[0]
+    corners = {u.name: u for u in g.vertices.uncertain if not u.scheduled}
+    assert set(corners) == {"Km/R", "KmKb/R", "1/J"}  # F_Va is exact in this file
+    assert not any(not u.scheduled for u in nominal.bands[0].vertices.uncertain)
+    # the corners are the coefficients' extremes over the tolerance box, found here by brute force
+    m = servo.motor
+    km = np.linspace(m.torque_constant.lo, m.torque_constant.hi, 41)
+    R = np.linspace(m.resistance.lo, m.resistance.hi, 41)
+    ratio = km[:, None] / R[None, :]
+    assert corners["Km/R"].min == pytest.approx(ratio.min(), rel=1e-9)
+    assert corners["Km/R"].max == pytest.approx(ratio.max(), rel=1e-9)
+    assert {u.name for u in lumped_intervals(parameter_box(servo, tolerances=True, payload=None))
+            if u.name in ROBUST_MOTOR} == set(corners)
+    # the decay rate holds at every vertex, corners included: each rule's frozen closed loop
+    vs, a = g.vertices, g.decay_rate
+    for v in range(len(vs.vertices)):
+        j = vs.rule_index[v]
+        Acl = vs.A[v] - vs.B[v] @ g.K[j][None, :]
+        assert np.max(np.linalg.eigvals(Acl).real) < -a, vs.vertices[v]
+    # a robust claim costs decay rate, and the nominal gains do not hold at the weakest motor's corner
+    assert a <= nominal.bands[0].decay_rate
+    gn = nominal.bands[0]
+    worst = max(np.max(np.linalg.eigvals(vs.A[v] - vs.B[v] @ gn.K[vs.rule_index[v]][None, :]).real)
+                for v in range(len(vs.vertices)))
+    assert worst > -gn.decay_rate
+    # and the written document's certificate is re-checked independently
+    assert all(r.ok for r in check_document(robust.to_dict()))

@@ -74,7 +74,7 @@ from ..fuzzy import Premise, Region, gravity_quotient, sector_bounds, spring_quo
 from ..params import Params
 from ..plant import PARAM_NAMES, param_dict, param_vector
 from ..reference import MoveTable, enforce_family, family_peaks, size_moves
-from ..robust import Uncertain, lumped_values, parameter_box, synthetic_parameters
+from ..robust import Uncertain, lumped_intervals, lumped_values, parameter_box, synthetic_parameters
 from .problem import Budget, CurrentBound, Prepared, Problem, ProblemData, Solution, disk_radius
 from .search import certificate_of, extract, find, rechecked
 from .tube import rest_offsets, tolerance_corners
@@ -91,6 +91,9 @@ BUDGET_MARGIN = 0.03
 #: The least ellipsoid, as a fraction of the tube: E contains ``TUBE rho`` on each angle, the link's
 #: natural frequency times that on each speed, and ``TUBE rho`` times a second on the integrator.
 TUBE = 0.1
+#: The lumped coefficients a robust tracking design (``spec.robust``) takes over the tolerances: the
+#: motor's (:data:`fjr_opt.robust.LUMPED`), which no scheduled premise of the law depends on.
+ROBUST_MOTOR: tuple[str, ...] = ("1/J", "KmKb/R", "Km/R", "F_Va")
 #: Threads for the independent parts of a design's reference (the friction sets' move tables).
 WORKERS = max(1, min(2, os.cpu_count() or 1))
 
@@ -168,9 +171,6 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
         raise DesignSpecError("design spec: the setpoint range must lie within +-180 deg")
     if setpoints[1] - setpoints[0] <= 0:
         raise DesignSpecError("design spec: the tracking law needs a setpoint range of positive width")
-    if spec.robust:
-        raise DesignSpecError("design spec: a tracking design robust over the tolerances is not available "
-                              "(verification measures the tolerances' effect); use law='setpoint' for --robust")
     P0 = param_dict(param_vector(params))
     v_lim = float(spec.v_max if spec.v_max is not None else params.motor.voltage_limit.nominal)
     i_lim = float(spec.current_limit if spec.current_limit is not None else params.motor.current_max.nominal)
@@ -284,6 +284,17 @@ def _band(sh: _Shared, band: tuple[float, float], progress, guess: float | None 
         uncertain = (Uncertain("1/I1", float(inv_i.min() - pad), float(inv_i.max() + pad),
                                float(lumped_values(dict(P0, m_P=0.5 * sum(band)))["1/I1"]),
                                "1 / (I_L + m_P l^2) at the declared payload", "1/(kg m^2)", scheduled=True),)
+    box = None
+    if spec.robust:
+        # the motor's tolerances as robust corners (the design matrices are multilinear in them); the
+        # link's and the spring's enter the scheduled premises, whose values the law computes from the
+        # nominal model, so they stay measured by verification, not certified
+        box = parameter_box(params, tolerances=True, payload=None)
+        motor = tuple(u for u in lumped_intervals(box) if u.name in ROBUST_MOTOR)
+        uncertain = uncertain + motor
+        notes.append("robust over the motor's tolerances: " + ", ".join(
+            f"{u.name} in [{u.min:.4g}, {u.max:.4g}] {u.unit}" for u in motor)
+            + "; the link's and the spring's tolerances are measured by verify, not certified")
     base = {k: float(v) for k, v in lumped_values(P0).items()}
     base["G/I1"] = 1.0
     p_vert = synthetic_parameters(base, p_nom)
@@ -297,7 +308,11 @@ def _band(sh: _Shared, band: tuple[float, float], progress, guess: float | None 
     omega = math.sqrt(max(a1, 1e-9) / I1)
     d_min = TUBE * rho * np.array([1.0, omega, 1.0, omega, 1.0])
     axes = [d_min[k] * np.eye(5)[k] for k in range(5)]
-    current = CurrentBound((float(P0["K_b"]),), float(P0["R"]), float(sh.i_lim - sh.i_peak), sh.i_lim)
+    if box is None:
+        current = CurrentBound((float(P0["K_b"]),), float(P0["R"]), float(sh.i_lim - sh.i_peak), sh.i_lim)
+    else:  # the feedback's current over the tolerances: both ends of K_b, the least R
+        current = CurrentBound(tuple(sorted({box["K_b"][0], box["K_b"][2]})), float(box["R"][0]),
+                               float(sh.i_lim - sh.i_peak), sh.i_lim)
     c1 = np.zeros(5)
     c1[0] = 1.0
     c3 = np.zeros(5)
