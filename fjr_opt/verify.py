@@ -1131,6 +1131,11 @@ class VerificationReport:
             lines.append(f"  ... and {len(fails) - 5} more failing runs")
         if self.execution.get("note"):
             lines.append(f"execution: {self.execution['note']}")
+        rep = [g for g in self.numerics.get("groups", ()) if "same_as" in g]
+        if rep:
+            lines.append(f"vibration switch: {len(rep)} of {len(self.numerics['groups'])} groups repeat another "
+                         "group's runs (no vibration signal, one friction set: the switch changes nothing); "
+                         "they were simulated once")
         for g in _numerics_summary(self.numerics.get("groups", ())):
             st, cc = g["step"], g.get("crosscheck")
             how = "given" if st["explicit"] else f"chosen from the plant, max |lambda| = {st['rate']:.3g} 1/s"
@@ -1465,9 +1470,18 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         keys += [(k, a, sp, d, fr) for k in range(len(samples))]
         numerics.append({"setpoint_deg": math.degrees(sp), "dither": d, "step": step.to_dict(),
                          "crosscheck": None} | ({"start_deg": math.degrees(a)} if tracking else {}))
+    # a lab without a vibration signal (amplitude 0) and one friction set: the vibration switch changes
+    # nothing, so a group that differs from an earlier one only in it is that group's runs again
+    same = _repeated_groups(groups, gains, p)
+    for g, num in enumerate(numerics):
+        if same[g] is not None:
+            num["same_as"] = same[g]
     t_cc = time.perf_counter()
     if spec.crosscheck:
         for g, num in zip(groups, numerics):
+            if "same_as" in num:
+                num["crosscheck"] = numerics[num["same_as"]]["crosscheck"]
+                continue
             cc = crosscheck(p, gains, g.scenario, g.overrides[0])
             num["crosscheck"] = cc.to_dict()
             if not cc.agree:
@@ -1485,7 +1499,8 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
                     f"single runs",
                     {"crosscheck": cc.to_dict(), "step": num["step"]})
     t_cc = time.perf_counter() - t_cc
-    plan = Plan(p, dict(gains), tuple(groups), default_jit(groups, float(gains["sample_time"]), spec.jit),
+    run_groups = [g for g, src in zip(groups, same) if src is None]
+    plan = Plan(p, dict(gains), tuple(run_groups), default_jit(run_groups, float(gains["sample_time"]), spec.jit),
                 spec.threads)
     bar = Progress(enabled=spec.progress) if progress is None else None
     try:
@@ -1495,8 +1510,17 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
     finally:
         if bar is not None:
             bar.close()
+    # back to every group: the repeated ones take their source's runs
+    ran = [i for i, src in enumerate(same) if src is None]
+    n_s = len(samples)
+    per = {gi: (list(out.metrics[j * n_s:(j + 1) * n_s]), out.envelopes[j]) for j, gi in enumerate(ran)}
+    metrics_all, env_all = [], []
+    for gi, src in enumerate(same):
+        ms, env = per[gi if src is None else src]
+        metrics_all += ms
+        env_all.append(env)
     runs = []
-    for (k, a, sp, d, fr), m in zip(keys, out.metrics):
+    for (k, a, sp, d, fr), m in zip(keys, metrics_all):
         tm = tmins[(a, sp)] if tracking else None
         # E is certified for the design model at nominal parameters: the tolerance samples' feed-forward
         # mismatch is a disturbance the certificate does not bound (DESIGN §8), so their e'Pe is reported only
@@ -1504,7 +1528,7 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         runs.append(RunRecord(k, sp, d, fr, m, not fails, fails, a, tm))
     envs = tuple(_envelope_from(e, g.scenario.final_setpoint, bool(g.scenario.dither),
                                 mv[0] if tracking else None)
-                 for g, e, (mv, _) in zip(groups, out.envelopes, runs_of))
+                 for g, e, (mv, _) in zip(groups, env_all, runs_of))
     undeclared = _undeclared_runs(p, gains, spec, tmins, crit) if tracking and spec.undeclared else ()
     return VerificationReport(
         spec=spec, criteria=crit, certificate=cert, runs=tuple(runs), samples=tuple(samples),
@@ -1513,6 +1537,44 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         execution=out.execution, numerics={"groups": numerics, "crosscheck_seconds": t_cc},
         undeclared=undeclared,
     )
+
+
+def _vibration_is_moot(gains: Mapping, params: Params) -> bool:
+    """True when the vibration switch changes neither the law nor the plant.
+
+    No vibration signal (amplitude 0), the parameter file's two friction sets
+    equal and, for a tracking law, its two friction sets and move tables equal.
+    """
+    if float(gains["dither"]["amplitude_pp"]) != 0.0:
+        return False
+    if params.friction["vibration"] != params.friction["no_vibration"]:
+        return False
+    if law_kind(gains) == "tracking":
+        tr = gains["tracking"]
+        return (tr["frictions"]["vibration"] == tr["frictions"]["no_vibration"]
+                and tr["move_tables"]["vibration"] == tr["move_tables"]["no_vibration"])
+    return True
+
+
+def _repeated_groups(groups, gains: Mapping, params: Params) -> list:
+    """For each group, the index of an earlier group whose runs it repeats exactly, else None.
+
+    A group repeats another when the vibration switch is moot
+    (:func:`_vibration_is_moot`) and the two differ only in it: the same
+    scenario otherwise, the same substeps and the same overrides for every
+    sample (a friction set's sampled values are drawn per set).
+    """
+    out: list = [None] * len(groups)
+    if not _vibration_is_moot(gains, params):
+        return out
+    for i, g in enumerate(groups):
+        for j in range(i):
+            h = groups[j]
+            if (out[j] is None and replace(g.scenario, dither=None) == replace(h.scenario, dither=None)
+                    and tuple(g.overrides) == tuple(h.overrides)):
+                out[i] = j
+                break
+    return out
 
 
 def _least_decay_rate(gains: Mapping) -> float:

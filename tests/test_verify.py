@@ -177,6 +177,28 @@ def test_sampler_fixed_payload_and_friction_sets(params):
 # ---------------------------------------------------------------------------
 # verify
 # ---------------------------------------------------------------------------
+def test_a_lab_without_a_vibration_signal_runs_each_group_once(params, gains):
+    import dataclasses
+
+    exact = params.nominal().friction["no_vibration"]
+    one_set = dataclasses.replace(params, friction={"no_vibration": exact, "vibration": exact})
+    quiet = copy.deepcopy(gains)
+    quiet["dither"]["amplitude_pp"] = 0.0
+    spec = VerifySpec(samples=2, seed=1, setpoints=(45 * DEG, 120 * DEG), dither=(True, False),
+                      check_certificate=False, jit=False, **RELAXED)
+    rep = verify(quiet, spec, params=one_set)
+    on = [r for r in rep.runs if r.dither]
+    off = [r for r in rep.runs if not r.dither]
+    assert len(on) == len(off) == 6 and [r.metrics for r in on] == [r.metrics for r in off]
+    assert len({r.metrics.settling_time for r in on}) > 1  # the samples differ: the parameters are drawn
+    assert [g.get("same_as") for g in rep.numerics["groups"]] == [None, None, 0, 1]
+    assert "2 of 4 groups repeat another group's runs" in rep.table()
+    # a vibration signal, or friction sets that differ, make the switch matter: every group runs
+    for g, p in ((gains, one_set), (quiet, params)):
+        rep = verify(g, spec, params=p)
+        assert all("same_as" not in x for x in rep.numerics["groups"])
+
+
 def test_a_stabilising_design_passes_and_the_report_says_so(params, gains, tmp_path):
     spec = VerifySpec(samples=3, seed=5, setpoints=(45 * DEG, 150 * DEG), dither=(True,),
                       check_certificate=False, jit=False, **RELAXED)
