@@ -13,8 +13,10 @@
    and the payload uniformly from its range, by a seeded
    :class:`numpy.random.Generator` (the same seed gives the same samples),
    plus the nominal plant; × the setpoints (default the paper's 45°, 120°,
-   150°); × the vibration signal on and off. Every run is the sampled lab
-   loop of :mod:`fjr_opt.simulate` from rest hanging down.
+   150°); × the vibration signal on and off (in a lab without one, amplitude
+   0 and one friction set, the switch changes nothing: those runs are
+   simulated once and reported for both settings). Every run is the sampled
+   lab loop of :mod:`fjr_opt.simulate` from rest hanging down.
 
 Pass criteria of one run of the set-point law (defaults, each changeable):
 
