@@ -306,6 +306,8 @@ def tracking_end_to_end(params, directory):
     t2 = time.perf_counter()
     tm, bands = g.timing, g.bands
     sum_bands = sum(b.timing["total"] for b in bands)
+    wall_bands = tm.get("bands_wall", sum_bands)
+    forked = tm.get("band_processes", 1) > 1
     final_checks = sum(b.timing.get("certificate", 0.0) for b in bands)
     st = {
         "end to end": t2 - t0,
@@ -313,12 +315,14 @@ def tracking_end_to_end(params, directory):
         "reference tables": tm.get("reference"),
         "size_moves": spy.get("size_moves"),
         "enforce_family": spy.get("enforce_family"),
-        "other shared set-up": tm["total"] - tm.get("reference", 0.0) - sum_bands,
-        "payload bands": sum_bands,
+        "other shared set-up": tm["total"] - tm.get("reference", 0.0) - wall_bands,
+        "payload bands": wall_bands,
+        "payload bands, summed": sum_bands,
         "LMI search": sum(b.timing.get("search", 0.0) for b in bands),
         "Clarabel": sum(b.solver["solve_time"] for b in bands),
         "CVXPY compile": sum(b.solver["setup_time"] for b in bands),
-        "candidate certificate checks": _minus(spy.get("certificate checks"), final_checks),
+        # the spies see this process only: with the bands in forked processes these checks ran there
+        "candidate certificate checks": None if forked else _minus(spy.get("certificate checks"), final_checks),
         "rest of the search": None,
         "certificate re-check of each band": final_checks,
         "write_gainfile()": t2 - t1,
@@ -327,7 +331,7 @@ def tracking_end_to_end(params, directory):
         "encode and write": _minus(t2 - t1, wspy.get("document re-check")),
     }
     st["rest of the search"] = _minus(st["LMI search"], st["Clarabel"], st["CVXPY compile"],
-                                      st["candidate certificate checks"])
+                                      st["candidate certificate checks"] or 0.0)
     rows = [{"payload": tuple(b.band), "alpha": float(b.decay_rate), "solves": int(b.solver["n_solves"]),
              "lmis": int(b.solver["n_lmis"]), "rules": len(b.rules), "search": b.timing.get("search"),
              "clarabel": b.solver["solve_time"], "compile": b.solver["setup_time"],
@@ -353,7 +357,8 @@ _STAGES = (
     ("size_moves (table nodes)", "size_moves", 3),
     ("enforce_family (between nodes, payloads)", "enforce_family", 3),
     ("other shared set-up (tolerance corners, rest offsets)", "other shared set-up", 2),
-    ("payload bands, all", "payload bands", 2),
+    ("payload bands, all (wall time)", "payload bands", 2),
+    ("the bands' own times, summed (two processes: more than the wall time)", "payload bands, summed", 3),
     ("LMI search (decay-rate bisection)", "LMI search", 3),
     ("Clarabel", "Clarabel", 4),
     ("CVXPY compile", "CVXPY compile", 4),

@@ -281,3 +281,35 @@ def test_a_robust_tracking_design_certifies_every_corner_of_the_motors_tolerance
     assert worst > -gn.decay_rate
     # and the written document's certificate is re-checked independently
     assert all(r.ok for r in check_document(robust.to_dict()))
+
+
+def test_the_payload_bands_give_the_same_gains_in_forked_processes_as_here(servo, monkeypatch):
+    import fjr_opt.synthesis.tracking as T
+
+    spec = DesignSpec(law="tracking", payload_bands=3)
+    three = T.payload_bands((0.0, 1.0), 3)
+    chains = T._chains(three)
+    assert len(chains) == 2 and sum(chains, ()) == tuple(three)  # contiguous, in band order
+    assert T._chains(three[:1]) == [three[:1]]
+    if T.WORKERS < 2:
+        pytest.skip("one core: the bands run here only")
+    import multiprocessing
+    import threading
+
+    assert "fork" in multiprocessing.get_all_start_methods()
+    # earlier tests may leave idle threads behind (then synthesis runs the chains here, with the same
+    # result); this test forks regardless, to check the forked path
+    monkeypatch.setattr(threading, "active_count", lambda: 1)
+    assert T._can_fork()
+    records = []
+    forked = T.synthesize_tracking(servo, spec, progress=records.append)
+    assert forked.timing["band_processes"] == 2
+    # every solve of the children reached the callback, here
+    assert len(records) == sum(g.solver["n_solves"] for g in forked.bands) > 0
+    monkeypatch.setattr(T, "WORKERS", 1)
+    assert not T._can_fork()
+    here = T.synthesize_tracking(servo, spec)
+    assert "band_processes" not in here.timing
+    assert [g.band for g in here.bands] == [g.band for g in forked.bands]
+    for a, b in zip(forked.bands, here.bands):
+        assert a.decay_rate == b.decay_rate and np.array_equal(a.K, b.K) and np.array_equal(a.P, b.P)

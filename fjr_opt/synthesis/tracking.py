@@ -60,7 +60,10 @@ and reports how far every run strays from the regulated point
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
+import queue
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -399,6 +402,84 @@ def _band(sh: _Shared, band: tuple[float, float], progress, guess: float | None 
                    problem=prep, tracking=sh.law, band=tuple(band))
 
 
+def _chain(sh: _Shared, bands, progress) -> tuple:
+    """The gain sets of neighbouring payload bands, one after the other.
+
+    Each search starts from its neighbours' decay rates (adjacent bands
+    certify similar rates): the last band's, scaled by the trend of the last two.
+    """
+    out: list[GainSet] = []
+    for b in bands:
+        guess = None
+        if len(out) >= 2:  # the trend of the last two
+            guess = out[-1].decay_rate * min(max(out[-1].decay_rate / out[-2].decay_rate, 0.5), 2.0)
+        elif out:
+            guess = out[-1].decay_rate
+        out.append(_band(sh, b, progress, guess))
+    return tuple(out)
+
+
+#: What a forked band process reads from its parent (set only while the pool runs).
+_FORKED: dict = {}
+
+
+def _chain_in_child(bands) -> tuple:
+    q = _FORKED.get("queue")
+    return _chain(_FORKED["shared"], bands, None if q is None else q.put)
+
+
+def _forked_chains(sh: _Shared, chains, progress) -> tuple:
+    """The chains' gain sets, one forked process per chain, in band order.
+
+    The LMI problems' compilation is Python, which threads would only
+    contend for; forked children start from this process's state (the
+    shared reference). Their solve records come back through a queue to
+    ``progress``, called here.
+    """
+    ctx = multiprocessing.get_context("fork")
+    q = ctx.Queue() if progress is not None else None
+    _FORKED.update(shared=sh, queue=q)
+    try:
+        with ctx.Pool(len(chains)) as pool:
+            res = pool.map_async(_chain_in_child, chains)
+            while not res.ready():
+                if q is None:
+                    res.wait(0.05)
+                    continue
+                try:
+                    progress(q.get(timeout=0.05))
+                except queue.Empty:
+                    pass
+            out = res.get()
+            while q is not None:  # the records still on their way
+                try:
+                    progress(q.get(timeout=0.05))
+                except queue.Empty:
+                    break
+    finally:
+        _FORKED.clear()
+    return tuple(g for chain in out for g in chain)
+
+
+#: The payload bands are certified in this many contiguous chains (each search starting from its
+#: neighbour's decay rate), whatever the machine, so that the gains do not depend on its cores.
+CHAINS = 2
+
+
+def _chains(bands) -> list:
+    """The payload bands split into :data:`CHAINS` contiguous chains (fewer for fewer bands)."""
+    n = min(CHAINS, len(bands))
+    edges = np.linspace(0, len(bands), n + 1).round().astype(int)
+    return [tuple(bands[edges[k]:edges[k + 1]]) for k in range(n)]
+
+
+def _can_fork() -> bool:
+    """True where the chains may run in forked processes: a second core, ``fork``, and no other
+    thread in this process (forking one is unsafe)."""
+    return (WORKERS > 1 and "fork" in multiprocessing.get_all_start_methods()
+            and threading.active_count() == 1)
+
+
 def synthesize_tracking(params: Params, spec: DesignSpec, *, progress=None) -> TrackingDesign:
     """Certified tracking-law gains for a robot, one gain set per payload band.
 
@@ -411,7 +492,12 @@ def synthesize_tracking(params: Params, spec: DesignSpec, *, progress=None) -> T
         ``payload_bands``, ``v_max``, ``current_limit``, ``conditions``,
         ``decay``, ``margin``, ``payload``, ``saturation``, ``solver``.
     progress : callable, optional
-        ``progress(record)`` after every LMI solve.
+        ``progress(record)`` after every LMI solve (called in this
+        process). The payload bands are certified in :data:`CHAINS`
+        contiguous chains, each search starting from its neighbour's decay
+        rate; on a machine with two cores the chains run in forked
+        processes (:func:`_can_fork` says when not), else one after the
+        other, with the same result.
 
     Returns
     -------
@@ -433,17 +519,15 @@ def synthesize_tracking(params: Params, spec: DesignSpec, *, progress=None) -> T
         raise DesignSpecError("synthesize_tracking needs a spec with law='tracking'")
     timing: dict = {}
     sh = _shared(params, spec, timing)
-    # one band after the other: the neighbours' decay rates start each search (adjacent bands certify
-    # similar rates), and the LMI problems' compilation is Python that threads would only contend for
-    bands: list[GainSet] = []
-    for b in payload_bands(sh.law.payload_range, spec.payload_bands):
-        guess = None
-        if len(bands) >= 2:  # the trend of the last two
-            guess = bands[-1].decay_rate * min(max(bands[-1].decay_rate / bands[-2].decay_rate, 0.5), 2.0)
-        elif bands:
-            guess = bands[-1].decay_rate
-        bands.append(_band(sh, b, progress, guess))
-    bands = tuple(bands)
+    all_bands = payload_bands(sh.law.payload_range, spec.payload_bands)
+    chains = _chains(all_bands)
+    t_bands = time.perf_counter()
+    if len(chains) > 1 and _can_fork():
+        bands = _forked_chains(sh, chains, progress)
+        timing["band_processes"] = len(chains)
+    else:  # the same chains one after the other: the same gains on any machine
+        bands = tuple(g for chain in chains for g in _chain(sh, chain, progress))
     timing["bands"] = [g.timing["total"] for g in bands]
+    timing["bands_wall"] = time.perf_counter() - t_bands
     timing["total"] = time.perf_counter() - t0
     return TrackingDesign(sh.law, bands, timing)
