@@ -313,3 +313,24 @@ def test_the_payload_bands_give_the_same_gains_in_forked_processes_as_here(servo
     assert [g.band for g in here.bands] == [g.band for g in forked.bands]
     for a, b in zip(forked.bands, here.bands):
         assert a.decay_rate == b.decay_rate and np.array_equal(a.K, b.K) and np.array_equal(a.P, b.P)
+
+
+def test_a_lost_band_process_is_a_clear_failure_not_a_hang(servo, monkeypatch):
+    import multiprocessing
+    import os
+    import threading
+
+    import fjr_opt.synthesis.tracking as T
+    from fjr_opt.errors import SolverFailure
+
+    if T.WORKERS < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        pytest.skip("the bands run in this process here")
+    monkeypatch.setattr(threading, "active_count", lambda: 1)
+
+    def killed(bands):  # a child that dies as a killed or out-of-memory process does
+        os._exit(9)
+
+    killed.__module__, killed.__qualname__ = T.__name__, "_chain_in_child"
+    monkeypatch.setattr(T, "_chain_in_child", killed)
+    with pytest.raises(SolverFailure, match="process certifying payload bands was lost"):
+        T.synthesize_tracking(servo, DesignSpec(law="tracking", payload_bands=2))

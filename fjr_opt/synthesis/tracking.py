@@ -65,14 +65,15 @@ import os
 import queue
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..certificate import check_certificate
 from ..design import FEEDBACK_SHARE, FRICTION_SETS, VELOCITY_FILTER, DesignSpec, GainSet, TrackingDesign, TrackingLaw
-from ..errors import CertificateError, DesignSpecError, InfeasibleError, ModelError
+from ..errors import CertificateError, DesignSpecError, InfeasibleError, ModelError, SolverFailure
 from ..fuzzy import Premise, Region, gravity_quotient, sector_bounds, spring_quotient
 from ..params import Params
 from ..plant import PARAM_NAMES, param_dict, param_vector
@@ -439,23 +440,31 @@ def _forked_chains(sh: _Shared, chains, progress) -> tuple:
     ctx = multiprocessing.get_context("fork")
     q = ctx.Queue() if progress is not None else None
     _FORKED.update(shared=sh, queue=q)
+
+    def drain(wait: float) -> bool:
+        """Pass on one record if one comes within ``wait`` seconds; False if none came."""
+        try:
+            progress(q.get(timeout=wait))
+            return True
+        except queue.Empty:
+            return False
+
     try:
-        with ctx.Pool(len(chains)) as pool:
-            res = pool.map_async(_chain_in_child, chains)
-            while not res.ready():
+        # a process pool that says so when a process is lost (BrokenProcessPool), not one that waits
+        with ProcessPoolExecutor(max_workers=len(chains), mp_context=ctx) as ex:
+            futures = [ex.submit(_chain_in_child, c) for c in chains]
+            while not all(f.done() for f in futures):
                 if q is None:
-                    res.wait(0.05)
-                    continue
-                try:
-                    progress(q.get(timeout=0.05))
-                except queue.Empty:
-                    pass
-            out = res.get()
-            while q is not None:  # the records still on their way
-                try:
-                    progress(q.get(timeout=0.05))
-                except queue.Empty:
-                    break
+                    wait(futures, timeout=0.05)
+                else:
+                    drain(0.05)
+            try:
+                out = [f.result() for f in futures]
+            except BrokenProcessPool:
+                raise SolverFailure("a process certifying payload bands was lost (killed, or out of "
+                                    "memory); nothing was written") from None
+            while q is not None and drain(0.05):  # the records still on their way
+                pass
     finally:
         _FORKED.clear()
     return tuple(g for chain in out for g in chain)
