@@ -449,23 +449,19 @@ class Metrics:
         return {k: clean(getattr(self, k)) for k in self.__dataclass_fields__}
 
 
-def _divergence_bounds(n_states: int) -> np.ndarray:
-    """The bound of each state of :data:`fjr_opt.plant.STATES` (inf for the integrator)."""
-    b = DIVERGENCE_BOUNDS
-    out = np.full(n_states, np.inf)
-    out[[0, 2]] = b["angle"]
-    out[[1, 3]] = b["speed"]
-    out[4] = b["current"]
-    return out
+#: :data:`DIVERGENCE_BOUNDS` per state of :data:`fjr_opt.plant.STATES` (inf: a state with no bound).
+_BOUND_OF = {"theta1": "angle", "theta2": "angle", "dtheta1": "speed", "dtheta2": "speed", "i_a": "current"}
+_STATE_BOUNDS = np.array([DIVERGENCE_BOUNDS[_BOUND_OF[n]] if n in _BOUND_OF else np.inf for n in STATES])
+_UNBOUNDED = ~np.isfinite(_STATE_BOUNDS)
 
 
 def _divergence_index(x: np.ndarray) -> int | None:
     """The first sample with a non-finite state or one beyond :data:`DIVERGENCE_BOUNDS`, or None."""
-    # one pass: NaN compares False, so a non-finite state fails "<=" like one out of bounds
-    # (an infinite integrator state too: inf <= inf holds, so it is tested for finiteness)
+    # NaN compares False, so a non-finite state fails "<=" like one out of bounds; a state without a
+    # bound (inf <= inf holds) is tested for finiteness
     with np.errstate(invalid="ignore"):
-        ok = np.abs(x) <= _divergence_bounds(x.shape[1])
-        ok[:, 5:] &= np.isfinite(x[:, 5:])
+        ok = np.abs(x) <= _STATE_BOUNDS
+        ok[:, _UNBOUNDED] &= np.isfinite(x[:, _UNBOUNDED])
     if ok.all():
         return None
     return int(np.flatnonzero(~ok.all(axis=1))[0])

@@ -166,6 +166,9 @@ class _Shared:
     i_peak: float
     phi_peak: float
     corners: tuple
+    #: ``spec.robust``: the tolerance box and the motor's robust coefficients (:data:`ROBUST_MOTOR`)
+    box: dict | None = None
+    motor: tuple = ()
 
 
 def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
@@ -230,8 +233,12 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
                       payload_range=tuple(payload_range), tables=tables, parameters=p_nom, tube=spec.tube,
                       mismatch={"dphi_max": dphi_max, "dV_max": dV_max, "corners": len(corners)},
                       moves=verification_moves(setpoints))
+    box, motor = None, ()
+    if spec.robust:
+        box = parameter_box(params, tolerances=True, payload=None)
+        motor = tuple(u for u in lumped_intervals(box) if u.name in ROBUST_MOTOR)
     return _Shared(params, spec, tuple(setpoints), P0, p_nom, v_lim, i_lim, mu, mu - dV_max, law,
-                   max(t.i_peak for t in tabs), max(t.phi_peak for t in tabs), tuple(corners))
+                   max(t.i_peak for t in tabs), max(t.phi_peak for t in tabs), tuple(corners), box, motor)
 
 
 def _parallel(fn, items) -> list:
@@ -288,16 +295,14 @@ def _band(sh: _Shared, band: tuple[float, float], progress, guess: float | None 
         uncertain = (Uncertain("1/I1", float(inv_i.min() - pad), float(inv_i.max() + pad),
                                float(lumped_values(dict(P0, m_P=0.5 * sum(band)))["1/I1"]),
                                "1 / (I_L + m_P l^2) at the declared payload", "1/(kg m^2)", scheduled=True),)
-    box = None
-    if spec.robust:
+    box = sh.box
+    if box is not None:
         # the motor's tolerances as robust corners (the design matrices are multilinear in them); the
         # link's and the spring's enter the scheduled premises, whose values the law computes from the
         # nominal model, so they stay measured by verification, not certified
-        box = parameter_box(params, tolerances=True, payload=None)
-        motor = tuple(u for u in lumped_intervals(box) if u.name in ROBUST_MOTOR)
-        uncertain = uncertain + motor
+        uncertain = uncertain + sh.motor
         notes.append("robust over the motor's tolerances: " + ", ".join(
-            f"{u.name} in [{u.min:.4g}, {u.max:.4g}] {u.unit}" for u in motor)
+            f"{u.name} in [{u.min:.4g}, {u.max:.4g}] {u.unit}" for u in sh.motor)
             + "; the link's and the spring's tolerances are measured by verify, not certified")
     base = {k: float(v) for k, v in lumped_values(P0).items()}
     base["G/I1"] = 1.0
