@@ -862,6 +862,14 @@ def _synth_spec(args, params):
     return DesignSpec(**kw)
 
 
+def _weakest(law) -> str:
+    """The summary's words on the motor the feed-forward's current is sized for."""
+    kappa = law.mismatch.get("torque_margin")
+    if kappa is None or kappa >= 1.0:
+        return ""
+    return f" (sized for a torque constant {100 * (1 - kappa):.3g} % below nominal, the tolerances' stack)"
+
+
 def _tracking_summary(d, path, t_total: float) -> None:
     from .plant import DESIGN_STATES
 
@@ -872,6 +880,7 @@ def _tracking_summary(d, path, t_total: float) -> None:
     print(f"  moves between any setpoints in [{math.degrees(lo):g}, {math.degrees(hi):g}] deg; "
           f"budget {g0.lab['voltage_limit']:g} V = feed-forward {law.v_budget:g} V + feedback {law.feedback_budget:g} V "
           "(the vibration signal uses what the two leave); "
+          f"feed-forward current {law.i_budget:.3g} A of {g0.lab['current_limit']:g} A{_weakest(law)}; "
           f"tube {math.degrees(law.tube):g} deg; payload [{law.payload_range[0]:g}, {law.payload_range[1]:g}] kg "
           f"in {len(d.bands)} band(s)")
     tab = law.tables["vibration"]

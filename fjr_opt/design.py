@@ -558,7 +558,10 @@ class TrackingLaw:
         the sector bounds are taken.
     mismatch : mapping
         The static mismatch of the tolerance corners at rest over the range:
-        ``{"dphi_max" (rad), "dV_max" (V), "corners"}``.
+        ``{"dphi_max" (rad), "dV_max" (V), "corners"}``, and
+        ``"torque_margin"``: the weakest torque constant the feed-forward's
+        current is sized for, over the nominal
+        (:func:`fjr_opt.synthesis.tracking.torque_margin`).
     moves : tuple of (float, float)
         The default verification moves ``(from, to)`` (rad).
     """

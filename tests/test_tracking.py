@@ -283,6 +283,60 @@ def test_a_robust_tracking_design_certifies_every_corner_of_the_motors_tolerance
     assert all(r.ok for r in check_document(robust.to_dict()))
 
 
+def test_the_feed_forward_current_leaves_the_weakest_motor_of_the_tolerances_within_the_limit(servo, robust_servo,
+                                                                                             params):
+    from fjr_opt.simulate import Scenario, simulate
+    from fjr_opt.synthesis.tracking import torque_margin
+
+    nominal, _ = robust_servo
+    law, g = nominal.law, nominal.bands[0]
+    # kappa stacks the catalogue factors of K_m,out = N eta_g eta_m k_t root-sum-square
+    side = servo.motor_side
+    tols = [1 - q.lo / q.nominal for q in (side.torque_constant, side.gear_efficiency, side.motor_efficiency)]
+    kappa = torque_margin(servo)
+    assert kappa == pytest.approx(1 - math.sqrt(sum(t * t for t in tols)), rel=1e-12) and kappa < 1
+    # an output-side file: K_m's own tolerance
+    assert params.motor_side is None
+    km = params.motor.torque_constant
+    assert torque_margin(params) == pytest.approx(km.lo / km.nominal)
+    # the feed-forward's current is sized for that motor, and the feedback's certified current is what it leaves
+    m = servo.motor
+    i_lim, mu, R = m.current_max.nominal, law.feedback_budget, m.resistance.nominal
+    assert law.i_budget == pytest.approx(kappa * (i_lim - min(mu / R, mu / m.voltage_limit.nominal * i_lim)))
+    i_peak = max(t.i_peak for pair in law.tables.values() for t in pair)
+    assert g.certificate.current_bound["budget"] == pytest.approx(i_lim - i_peak / kappa)
+    # the weakest motor follows the longest move at the heaviest payload within the current limit, on the
+    # lab's encoders, where it needs 1 / kappa times the nominal current
+    lo, hi = law.payload_range
+    weak = {"K_m": kappa * float(param_dict(param_vector(servo))["K_m"])}
+    runs = {name: simulate(servo, nominal.to_dict(), Scenario(setpoint=math.radians(90.0), duration=1.5,
+                                                               payload=hi, overrides=tuple(ov.items())))
+            for name, ov in (("nominal", {}), ("weak", weak))}
+    assert runs["weak"].metrics.peak_current > runs["nominal"].metrics.peak_current * (1 + 0.5 * (1 / kappa - 1))
+    assert runs["weak"].metrics.peak_current <= i_lim
+    assert abs(runs["weak"].metrics.overshoot) <= 2.0
+
+
+def test_the_ellipsoid_holds_the_integral_of_the_tube_over_one_period_of_the_link(servo, robust_servo,
+                                                                                  monkeypatch):
+    import fjr_opt.synthesis.tracking as T
+
+    nominal, _ = robust_servo
+    g = nominal.bands[0]
+    P0 = param_dict(param_vector(servo))
+    I1 = P0["I_L"] + 0.5 * sum(g.band) * P0["l"] ** 2
+    omega = math.sqrt(P0["a1"] / I1)
+    rho = nominal.law.tube
+    point = np.zeros(5)
+    point[4] = T.TUBE * rho * min(T.INTEGRATOR_SPAN / omega, T.INTEGRATOR_SPAN_MAX)
+    assert point @ g.P @ point <= 1 + 1e-9
+    assert T.INTEGRATOR_SPAN / omega < 0.5  # the link's period, not a fixed second: this link rings at 3 to 4 Hz
+    # an integrator span of a fixed second caps the decay rate of this fast link well below its own
+    monkeypatch.setattr(T, "INTEGRATOR_SPAN", omega * 1.0)
+    slow = synthesize_tracking(servo, DesignSpec(law="tracking", payload_bands=1))
+    assert slow.bands[0].decay_rate < 0.6 * g.decay_rate
+
+
 def test_the_payload_bands_give_the_same_gains_in_forked_processes_as_here(servo, monkeypatch):
     import fjr_opt.synthesis.tracking as T
 

@@ -9,8 +9,12 @@ through PDC gains scheduled on quotients taken around the moving reference.
 The drive's voltage is split: the feedback is clipped to ``mu``
 (``DesignSpec.feedback_budget``, by default a quarter of ``V_lim``), the
 feed-forward is sized to ``V_lim - mu`` and to the current
-``i_lim - min(mu / R, mu i_lim / V_lim)``, and the vibration signal gets
-what the two leave, so the three together never exceed ``V_lim``.
+``kappa (i_lim - min(mu / R, mu i_lim / V_lim))``, ``kappa`` the weakest
+torque constant planned for over the nominal one (:func:`torque_margin`: a
+weaker motor needs ``1 / kappa`` times the current to follow the same
+reference), and the
+vibration signal gets what the two leave, so the three together never
+exceed ``V_lim``.
 
 The certificate: robust exponential decay of the tracking-error dynamics of
 the design model on an ellipsoid ``E = {e^T P e <= 1}``, with the §4
@@ -44,7 +48,7 @@ band of the declared payload.
 With the bounds: ``|sum h K e| <= mu - max |Delta V|`` on ``E`` (the
 feedback stays within its clip, the regulated offset of the tolerances
 included: :mod:`fjr_opt.synthesis.tube`), ``|i_a - i_ref| <= i_lim -
-max |i_ref|``, ``E`` inside ``|e1| <= rho`` and ``|e3 - e1| <= rho``, and ``E``
+max |i_ref| / kappa``, ``E`` inside ``|e1| <= rho`` and ``|e3 - e1| <= rho``, and ``E``
 containing the measurement tube (:data:`TUBE`). The decay rate is the
 largest certifiable one (bisection). :mod:`fjr_opt.certificate` re-checks
 the LMIs and the bounds before any gain file is written.
@@ -93,8 +97,15 @@ TARGET_FRACTIONS: tuple[float, ...] = (0.3, 0.8, 1.0)
 #: grid, for what a denser grid (the certificate's re-check) may find between its moves.
 BUDGET_MARGIN = 0.03
 #: The least ellipsoid, as a fraction of the tube: E contains ``TUBE rho`` on each angle, the link's
-#: natural frequency times that on each speed, and ``TUBE rho`` times a second on the integrator.
+#: natural frequency ``omega`` times that on each speed, and on the integrator that angle error held for
+#: one period of the link's mode, at most a second (:data:`INTEGRATOR_SPAN`). A fixed second on a fast
+#: link (a 4 Hz mode) caps the decay rate: to unwind the integrator at rate ``alpha`` the angle error
+#: grows to about ``alpha`` times its extent, which the region ``|e1| <= rho`` bounds.
 TUBE = 0.1
+#: The integrator's least extent: the tube's angle error ``TUBE rho`` held for ``INTEGRATOR_SPAN / omega``
+#: (one period of the link's natural mode), at most :data:`INTEGRATOR_SPAN_MAX` s.
+INTEGRATOR_SPAN = 2 * math.pi
+INTEGRATOR_SPAN_MAX = 1.0
 #: The lumped coefficients a robust tracking design (``spec.robust``) takes over the tolerances: the
 #: motor's (:data:`fjr_opt.robust.LUMPED`), which no scheduled premise of the law depends on.
 ROBUST_MOTOR: tuple[str, ...] = ("1/J", "KmKb/R", "Km/R", "F_Va")
@@ -166,9 +177,28 @@ class _Shared:
     i_peak: float
     phi_peak: float
     corners: tuple
+    #: the weakest torque constant planned for over the nominal one (:func:`torque_margin`)
+    kappa: float
     #: ``spec.robust``: the tolerance box and the motor's robust coefficients (:data:`ROBUST_MOTOR`)
     box: dict | None = None
     motor: tuple = ()
+
+
+def torque_margin(params: Params) -> float:
+    """``kappa``: the weakest output torque constant the feed-forward's current is sized for, over the nominal.
+
+    ``1 - sqrt(sum tol_i^2)`` over the relative lower tolerances of the
+    factors of ``K_m,out``: for a motor-side file ``k_t``, ``eta_gear`` and
+    ``eta_motor`` (independent catalogue tolerances, stacked root-sum-square),
+    else ``K_m``'s own. A motor whose torque constant is ``kappa`` times the
+    nominal needs ``1 / kappa`` times the current to follow the same
+    reference. 1 without a tolerance.
+    """
+    side = params.motor_side
+    qs = ((side.torque_constant, side.gear_efficiency, side.motor_efficiency) if side is not None
+          else (params.motor.torque_constant,))
+    tol = [max(0.0, 1.0 - q.lo / q.nominal) for q in qs if q.nominal > 0]
+    return max(1e-3, 1.0 - math.sqrt(sum(t * t for t in tol)))
 
 
 def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
@@ -184,8 +214,12 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
     mu = float(spec.feedback_budget if spec.feedback_budget is not None else FEEDBACK_SHARE * v_lim)
     v_ff = v_lim - mu
     # the feedback's current: mu / R at stall, or its share of the limit where that is less (a low-resistance
-    # armature); the certificate bounds the feedback's actual current, |i_a - i_ref| <= i_lim - i_peak
-    i_ff = i_lim - min(mu / float(P0["R"]), mu / v_lim * i_lim)
+    # armature); the certificate bounds the feedback's actual current, |i_a - i_ref| <= i_lim - i_peak / kappa.
+    # The feed-forward's share is sized for the weakest motor of the tolerances: one whose torque constant
+    # is kappa times the nominal needs 1 / kappa times the current to follow the same reference.
+    box_t = parameter_box(params, tolerances=True, payload=None)
+    kappa = torque_margin(params)
+    i_ff = (i_lim - min(mu / float(P0["R"]), mu / v_lim * i_lim)) * kappa
     if v_ff <= 0 or i_ff <= 0:
         raise InfeasibleError(f"the feedback budget {mu:g} V leaves the feed-forward no voltage or current "
                               f"(V_lim = {v_lim:g} V, i_lim = {i_lim:g} A)", {"feedback_budget_max": v_lim})
@@ -231,14 +265,15 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
                               f"{mu:g} V feedback budget", {"feedback_budget_min": dV_max})
     law = TrackingLaw(feedback_budget=mu, v_budget=v_ff, i_budget=i_ff, frictions=frictions,
                       payload_range=tuple(payload_range), tables=tables, parameters=p_nom, tube=spec.tube,
-                      mismatch={"dphi_max": dphi_max, "dV_max": dV_max, "corners": len(corners)},
+                      mismatch={"dphi_max": dphi_max, "dV_max": dV_max, "corners": len(corners),
+                                "torque_margin": kappa},
                       moves=verification_moves(setpoints))
     box, motor = None, ()
     if spec.robust:
-        box = parameter_box(params, tolerances=True, payload=None)
+        box = box_t
         motor = tuple(u for u in lumped_intervals(box) if u.name in ROBUST_MOTOR)
     return _Shared(params, spec, tuple(setpoints), P0, p_nom, v_lim, i_lim, mu, mu - dV_max, law,
-                   max(t.i_peak for t in tabs), max(t.phi_peak for t in tabs), tuple(corners), box, motor)
+                   max(t.i_peak for t in tabs), max(t.phi_peak for t in tabs), tuple(corners), kappa, box, motor)
 
 
 def _parallel(fn, items) -> list:
@@ -315,13 +350,14 @@ def _band(sh: _Shared, band: tuple[float, float], progress, guess: float | None 
 
     I1 = P0["I_L"] + 0.5 * sum(band) * P0["l"] ** 2
     omega = math.sqrt(max(a1, 1e-9) / I1)
-    d_min = TUBE * rho * np.array([1.0, omega, 1.0, omega, 1.0])
+    d_min = TUBE * rho * np.array([1.0, omega, 1.0, omega, min(INTEGRATOR_SPAN / omega, INTEGRATOR_SPAN_MAX)])
     axes = [d_min[k] * np.eye(5)[k] for k in range(5)]
+    # what the weakest motor's feed-forward current leaves the feedback
+    i_fb = float(sh.i_lim - sh.i_peak / sh.kappa)
     if box is None:
-        current = CurrentBound((float(P0["K_b"]),), float(P0["R"]), float(sh.i_lim - sh.i_peak), sh.i_lim)
+        current = CurrentBound((float(P0["K_b"]),), float(P0["R"]), i_fb, sh.i_lim)
     else:  # the feedback's current over the tolerances: both ends of K_b, the least R
-        current = CurrentBound(tuple(sorted({box["K_b"][0], box["K_b"][2]})), float(box["R"][0]),
-                               float(sh.i_lim - sh.i_peak), sh.i_lim)
+        current = CurrentBound(tuple(sorted({box["K_b"][0], box["K_b"][2]})), float(box["R"][0]), i_fb, sh.i_lim)
     c1 = np.zeros(5)
     c1[0] = 1.0
     c3 = np.zeros(5)
