@@ -233,6 +233,20 @@ class MotorSide:
         n = self.gear_ratio
         return n * eta_gear * eta_motor * k_t, n * k_m
 
+    def makes(self, motor: "Motor") -> bool:
+        """True when ``motor``'s referred constants are still this record's products at every end.
+
+        False for a Params whose ``K_m`` or ``K_b`` was replaced after
+        loading (an identified value, say): its intervals are then its own.
+        """
+        for end in ("lo", "hi", "nominal"):
+            km, kb = self.referred(*(getattr(q, end) for q in (self.torque_constant, self.backemf_constant,
+                                                                 self.gear_efficiency, self.motor_efficiency)))
+            if not (math.isclose(km, getattr(motor.torque_constant, end), rel_tol=1e-9)
+                    and math.isclose(kb, getattr(motor.backemf_constant, end), rel_tol=1e-9)):
+                return False
+        return True
+
 
 @dataclass(frozen=True)
 class FrictionSet:

@@ -610,15 +610,7 @@ def _motor_side(params: Params):
     the referred intervals.
     """
     side = params.motor_side
-    if side is None:
-        return None
-    m = params.motor
-    for end in ("lo", "hi", "nominal"):
-        km, kb = side.referred(*(getattr(getattr(side, f), end) for f in _SIDE_FIELDS))
-        if not (math.isclose(km, getattr(m.torque_constant, end), rel_tol=1e-9)
-                and math.isclose(kb, getattr(m.backemf_constant, end), rel_tol=1e-9)):
-            return None
-    return side
+    return side if side is not None and side.makes(params.motor) else None
 
 
 def _referred_draw(params: Params, side, u) -> dict[str, float]:

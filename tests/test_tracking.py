@@ -299,6 +299,13 @@ def test_the_feed_forward_current_leaves_the_weakest_motor_of_the_tolerances_wit
     assert params.motor_side is None
     km = params.motor.torque_constant
     assert torque_margin(params) == pytest.approx(km.lo / km.nominal)
+    # a motor-side file whose K_m was replaced after loading (an identified value): its own interval counts
+    from dataclasses import replace
+
+    q = servo.motor.torque_constant
+    known = replace(servo, motor=replace(servo.motor, torque_constant=replace(q, lo=0.98 * q.nominal,
+                                                                              hi=1.02 * q.nominal)))
+    assert torque_margin(known) == pytest.approx(0.98)
     # the feed-forward's current is sized for that motor, and the feedback's certified current is what it leaves
     m = servo.motor
     i_lim, mu, R = m.current_max.nominal, law.feedback_budget, m.resistance.nominal

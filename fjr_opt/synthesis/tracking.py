@@ -190,13 +190,13 @@ def torque_margin(params: Params) -> float:
     ``1 - sqrt(sum tol_i^2)`` over the relative lower tolerances of the
     factors of ``K_m,out``: for a motor-side file ``k_t``, ``eta_gear`` and
     ``eta_motor`` (independent catalogue tolerances, stacked root-sum-square),
-    else ``K_m``'s own. A motor whose torque constant is ``kappa`` times the
+    else (or when ``K_m`` was replaced after loading) ``K_m``'s own. A motor whose torque constant is ``kappa`` times the
     nominal needs ``1 / kappa`` times the current to follow the same
     reference. 1 without a tolerance.
     """
     side = params.motor_side
-    qs = ((side.torque_constant, side.gear_efficiency, side.motor_efficiency) if side is not None
-          else (params.motor.torque_constant,))
+    qs = ((side.torque_constant, side.gear_efficiency, side.motor_efficiency)
+          if side is not None and side.makes(params.motor) else (params.motor.torque_constant,))
     tol = [max(0.0, 1.0 - q.lo / q.nominal) for q in qs if q.nominal > 0]
     return max(1e-3, 1.0 - math.sqrt(sum(t * t for t in tol)))
 
@@ -217,7 +217,6 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
     # armature); the certificate bounds the feedback's actual current, |i_a - i_ref| <= i_lim - i_peak / kappa.
     # The feed-forward's share is sized for the weakest motor of the tolerances: one whose torque constant
     # is kappa times the nominal needs 1 / kappa times the current to follow the same reference.
-    box_t = parameter_box(params, tolerances=True, payload=None)
     kappa = torque_margin(params)
     i_ff = (i_lim - min(mu / float(P0["R"]), mu / v_lim * i_lim)) * kappa
     if v_ff <= 0 or i_ff <= 0:
@@ -270,7 +269,7 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
                       moves=verification_moves(setpoints))
     box, motor = None, ()
     if spec.robust:
-        box = box_t
+        box = parameter_box(params, tolerances=True, payload=None)
         motor = tuple(u for u in lumped_intervals(box) if u.name in ROBUST_MOTOR)
     return _Shared(params, spec, tuple(setpoints), P0, p_nom, v_lim, i_lim, mu, mu - dV_max, law,
                    max(t.i_peak for t in tabs), max(t.phi_peak for t in tabs), tuple(corners), kappa, box, motor)
