@@ -978,6 +978,10 @@ def check_reference_budget(doc: Mapping, *, raise_on_failure: bool = True) -> Cl
     runs. The claim holds when ``|V_ff| <= v_budget`` and ``|i_ff| <= i_budget``
     everywhere on it: with the feedback clipped to ``mu = V_lim - v_budget``
     and the vibration signal to the headroom, the drive's clip then never acts.
+    And the current adds up: each band's certified feedback current plus the
+    largest ``|i_ff|`` over ``kappa`` (``tracking.mismatch.torque_margin``, 1
+    in files without it: the weakest motor planned for) is within
+    ``current_limit``.
 
     Returns
     -------
@@ -1005,6 +1009,15 @@ def check_reference_budget(doc: Mapping, *, raise_on_failure: bool = True) -> Cl
     if abs((float(doc["voltage_limit"]) - v_budget) - mu) > 1e-9 * float(doc["voltage_limit"]):
         failures.append(f"reference budget: the feed-forward's {v_budget:g} V and the feedback's "
                         f"{mu:g} V do not add up to the drive's {doc['voltage_limit']:g} V")
+    # the current: the weakest motor planned for (torque constant kappa times the nominal) needs 1 / kappa
+    # times the feed-forward's current; with each band's certified feedback current that stays in the limit
+    kappa = float(tr.get("mismatch", {}).get("torque_margin", 1.0))
+    i_lim = float(doc["current_limit"])
+    for k, band in enumerate(doc.get("bands", ())):
+        cb = band.get("certificate", {}).get("current_bound")
+        if cb is not None and float(cb["budget"]) + r["i"] / kappa > i_lim * (1 + 1e-9):
+            failures.append(f"reference budget: band {k + 1}'s feedback current {float(cb['budget']):.4g} A and "
+                            f"the feed-forward's {r['i']:.4g} A / {kappa:.4g} exceed the limit {i_lim:g} A")
     rep = ClaimReport(tuple(failures), {"V_ff max": r["V"], "i_ff max": r["i"], "moves": float(r["moves"])})
     if failures and raise_on_failure:
         raise CertificateError("certificate check failed: " + "; ".join(failures))

@@ -310,8 +310,18 @@ def test_the_feed_forward_current_leaves_the_weakest_motor_of_the_tolerances_wit
     m = servo.motor
     i_lim, mu, R = m.current_max.nominal, law.feedback_budget, m.resistance.nominal
     assert law.i_budget == pytest.approx(kappa * (i_lim - min(mu / R, mu / m.voltage_limit.nominal * i_lim)))
-    i_peak = max(t.i_peak for pair in law.tables.values() for t in pair)
+    from fjr_opt.certificate import check_reference_budget
+    from fjr_opt.gainfile import gains_to_dict
+
+    doc = gains_to_dict(nominal)
+    i_peak = check_reference_budget(doc).values["i_ff max"]  # on the re-check's own grid
+    assert i_peak >= max(t.i_peak for pair in law.tables.values() for t in pair)
     assert g.certificate.current_bound["budget"] == pytest.approx(i_lim - i_peak / kappa)
+    # a file whose feedback claims more current than the weakest motor leaves is refused by the re-check
+    forged = copy.deepcopy(doc)
+    forged["bands"][0]["certificate"]["current_bound"]["budget"] *= 1.01
+    rep = check_reference_budget(forged, raise_on_failure=False)
+    assert not rep.ok and "exceed the limit" in rep.failures[0]
     # the weakest motor follows the longest move at the heaviest payload within the current limit, on the
     # lab's encoders, where it needs 1 / kappa times the nominal current
     lo, hi = law.payload_range
