@@ -978,10 +978,10 @@ def check_reference_budget(doc: Mapping, *, raise_on_failure: bool = True) -> Cl
     runs. The claim holds when ``|V_ff| <= v_budget`` and ``|i_ff| <= i_budget``
     everywhere on it: with the feedback clipped to ``mu = V_lim - v_budget``
     and the vibration signal to the headroom, the drive's clip then never acts.
-    And the current adds up: each band's certified feedback current plus the
-    largest ``|i_ff|`` over ``kappa`` (``tracking.mismatch.torque_margin``, 1
-    in files without it: the weakest motor planned for) is within
-    ``current_limit``.
+    And, in a file that states ``kappa`` (``tracking.mismatch.torque_margin``:
+    the weakest motor planned for), the current adds up: each band's
+    certified feedback current plus the largest ``|i_ff|`` over ``kappa`` is
+    within ``current_limit``.
 
     Returns
     -------
@@ -1011,9 +1011,10 @@ def check_reference_budget(doc: Mapping, *, raise_on_failure: bool = True) -> Cl
                         f"{mu:g} V do not add up to the drive's {doc['voltage_limit']:g} V")
     # the current: the weakest motor planned for (torque constant kappa times the nominal) needs 1 / kappa
     # times the feed-forward's current; with each band's certified feedback current that stays in the limit
-    kappa = float(tr.get("mismatch", {}).get("torque_margin", 1.0))
-    i_lim = float(doc["current_limit"])
-    for k, band in enumerate(doc.get("bands", ())):
+    # (a claim the files make since they state kappa; earlier ones took the largest current on the sizing grid)
+    stated = tr.get("mismatch", {}).get("torque_margin")
+    kappa, i_lim = float(stated if stated is not None else 1.0), float(doc["current_limit"])
+    for k, band in enumerate(doc.get("bands", ()) if stated is not None else ()):
         cb = band.get("certificate", {}).get("current_bound")
         if cb is not None and float(cb["budget"]) + r["i"] / kappa > i_lim * (1 + 1e-9):
             failures.append(f"reference budget: band {k + 1}'s feedback current {float(cb['budget']):.4g} A and "
