@@ -980,8 +980,10 @@ def check_reference_budget(doc: Mapping, *, raise_on_failure: bool = True) -> Cl
     and the vibration signal to the headroom, the drive's clip then never acts.
     And, in a file that states ``kappa`` (``tracking.mismatch.torque_margin``:
     the weakest motor planned for), the current adds up: each band's
-    certified feedback current plus the largest ``|i_ff|`` over ``kappa`` is
-    within ``current_limit``.
+    certified feedback current plus the move tables' largest ``|i_ff|``
+    (``i_peak``, found on their sizing grid) over ``kappa`` is within
+    ``current_limit``. The denser grid's ``|i_ff|`` (``"i_ff max"``) may exceed
+    the tables' peak by a little; it is held to ``i_budget`` only.
 
     Returns
     -------
@@ -1010,16 +1012,18 @@ def check_reference_budget(doc: Mapping, *, raise_on_failure: bool = True) -> Cl
         failures.append(f"reference budget: the feed-forward's {v_budget:g} V and the feedback's "
                         f"{mu:g} V do not add up to the drive's {doc['voltage_limit']:g} V")
     # the current: the weakest motor planned for (torque constant kappa times the nominal) needs 1 / kappa
-    # times the feed-forward's current; with each band's certified feedback current that stays in the limit
-    # (a claim the files make since they state kappa; earlier ones took the largest current on the sizing grid)
+    # times the feed-forward's current, the tables' own peak; with each band's certified feedback current
+    # that stays in the limit (a claim the files make since they state kappa)
     stated = tr.get("mismatch", {}).get("torque_margin")
     kappa, i_lim = float(stated if stated is not None else 1.0), float(doc["current_limit"])
+    i_tab = max(t.i_peak for pair in tables.values() for t in pair)
     for k, band in enumerate(doc.get("bands", ()) if stated is not None else ()):
         cb = band.get("certificate", {}).get("current_bound")
-        if cb is not None and float(cb["budget"]) + r["i"] / kappa > i_lim * (1 + 1e-9):
+        if cb is not None and float(cb["budget"]) + i_tab / kappa > i_lim * (1 + 1e-9):
             failures.append(f"reference budget: band {k + 1}'s feedback current {float(cb['budget']):.4g} A and "
-                            f"the feed-forward's {r['i']:.4g} A / {kappa:.4g} exceed the limit {i_lim:g} A")
-    rep = ClaimReport(tuple(failures), {"V_ff max": r["V"], "i_ff max": r["i"], "moves": float(r["moves"])})
+                            f"the feed-forward's {i_tab:.4g} A / {kappa:.4g} exceed the limit {i_lim:g} A")
+    rep = ClaimReport(tuple(failures), {"V_ff max": r["V"], "i_ff max": r["i"], "i_ff max, tables": i_tab,
+                                        "moves": float(r["moves"])})
     if failures and raise_on_failure:
         raise CertificateError("certificate check failed: " + "; ".join(failures))
     return rep

@@ -314,8 +314,8 @@ def test_the_feed_forward_current_leaves_the_weakest_motor_of_the_tolerances_wit
     from fjr_opt.gainfile import gains_to_dict
 
     doc = gains_to_dict(nominal)
-    i_peak = check_reference_budget(doc).values["i_ff max"]  # on the re-check's own grid
-    assert i_peak >= max(t.i_peak for pair in law.tables.values() for t in pair)
+    i_peak = max(t.i_peak for pair in law.tables.values() for t in pair)
+    assert check_reference_budget(doc).values["i_ff max, tables"] == pytest.approx(i_peak)
     assert g.certificate.current_bound["budget"] == pytest.approx(i_lim - i_peak / kappa)
     # a file whose feedback claims more current than the weakest motor leaves is refused by the re-check
     forged = copy.deepcopy(doc)

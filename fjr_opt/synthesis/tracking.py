@@ -232,7 +232,7 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
     v_chk, i_chk = (1.0 - BUDGET_MARGIN) * v_ff, (1.0 - BUDGET_MARGIN) * i_ff
 
     def tables_of(name):
-        """The (payload lo, payload hi) tables of one friction set, and their largest current on the check's grid."""
+        """The (payload lo, payload hi) tables of one friction set."""
         one = {name: frictions[name]}
         pair = size_moves(p_nom, setpoints, v_chk, i_chk, cases=[(frictions[name], m) for m in payload_range])
         # the law interpolates between nodes and payloads: slow the nodes where that breaks the budget
@@ -244,18 +244,16 @@ def _shared(params: Params, spec: DesignSpec, timing: dict) -> _Shared:
         if peak["V"] > v_ff or peak["i"] > i_ff:
             pair = enforce_family(p_nom, setpoints, one, {name: pair}, payload_range, v_chk, i_chk,
                                   theta_points=25, size_points=33, n_time=240)[name]
-            peak = family_peaks(p_nom, setpoints, one, {name: pair}, payload_range)
-        return pair, max(float(peak["i"]), max(t.i_peak for t in pair))
+        return pair
 
     try:
-        sized = dict(zip(FRICTION_SETS, _parallel(tables_of, FRICTION_SETS)))
+        tables = dict(zip(FRICTION_SETS, _parallel(tables_of, FRICTION_SETS)))
     except ModelError as exc:
         raise InfeasibleError(f"the reference: {exc}", {"feed_forward_budget": v_ff}) from None
-    tables = {k: v[0] for k, v in sized.items()}
-    # the feed-forward's largest current, on the grid the certificate re-checks it on as well: the
-    # feedback's certified current is what the weakest motor leaves of the limit (i_lim - i_peak / kappa)
-    i_peak = max(v[1] for v in sized.values())
     tabs = [t for pair in tables.values() for t in pair]
+    # the feed-forward's largest current (the tables' own): the feedback's certified current is what the
+    # weakest motor leaves of the limit, i_lim - i_peak / kappa
+    i_peak = max(t.i_peak for t in tabs)
     timing["reference"] = time.perf_counter() - t1
     corners = tolerance_corners(params, payload_range)
     grid = np.linspace(setpoints[0], setpoints[1], 61)
