@@ -988,7 +988,7 @@ def check_reference_budget(doc: Mapping, *, raise_on_failure: bool = True) -> Cl
     Returns
     -------
     ClaimReport
-        ``values``: ``"V_ff max"``, ``"i_ff max"``, ``"moves"``.
+        ``values``: ``"V_ff max"``, ``"i_ff max"``, ``"i_ff max, tables"``, ``"moves"``.
     """
     from .plant import PARAM_NAMES
     from .reference import MoveTable, family_peaks
