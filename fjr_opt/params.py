@@ -56,7 +56,7 @@ import tomllib
 import warnings
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 from .errors import ParameterError, ParameterWarning
 
@@ -221,6 +221,10 @@ class MotorSide:
     motor_efficiency: Quantity
     gear_ratio: float
 
+    #: The uncertain fields, in the order :meth:`referred` takes their values.
+    FIELDS: ClassVar[tuple[str, ...]] = ("torque_constant", "backemf_constant", "gear_efficiency",
+                                         "motor_efficiency")
+
     @property
     def tied(self) -> bool:
         """True when ``k_t`` and ``k_m`` are one constant: the same SI value and the same interval."""
@@ -240,8 +244,7 @@ class MotorSide:
         loading (an identified value, say): its intervals are then its own.
         """
         for end in ("lo", "hi", "nominal"):
-            km, kb = self.referred(*(getattr(q, end) for q in (self.torque_constant, self.backemf_constant,
-                                                                 self.gear_efficiency, self.motor_efficiency)))
+            km, kb = self.referred(*(getattr(getattr(self, f), end) for f in self.FIELDS))
             if not (math.isclose(km, getattr(motor.torque_constant, end), rel_tol=1e-9)
                     and math.isclose(kb, getattr(motor.backemf_constant, end), rel_tol=1e-9)):
                 return False

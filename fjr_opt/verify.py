@@ -104,7 +104,7 @@ from .certificate import check_document
 from .controller import check_setpoint, law_kind, load_gains, setpoint_range
 from .errors import FjrError, GainFileError, NumericalError, ParameterError, SimulationError
 from .gainfile import validate_law
-from .params import Params, load_params, params_from_text
+from .params import MotorSide, Params, load_params, params_from_text
 from .plant import PARAM_NAMES
 from .simulate import BAND_FLOOR_COUNTS, Metrics, Scenario, available_memory, band_floor, crosscheck, format_bytes, resolve_friction, step_for
 
@@ -582,7 +582,7 @@ def sample_parameters(params: Params, n: int, seed: int | np.random.Generator = 
     table = _quantity_table(params)
     keys = list(table)
     side = _motor_side(params)
-    u = rng.random((int(n), len(keys) + (len(_SIDE_FIELDS) if side is not None else 0)))
+    u = rng.random((int(n), len(keys) + (len(MotorSide.FIELDS) if side is not None else 0)))
     out = []
     for row in u:
         s = {}
@@ -599,7 +599,6 @@ def sample_parameters(params: Params, n: int, seed: int | np.random.Generator = 
 
 
 #: The motor-side values a draw of a ``referred = "motor"`` file takes one by one.
-_SIDE_FIELDS = ("torque_constant", "backemf_constant", "gear_efficiency", "motor_efficiency")
 
 
 def _motor_side(params: Params):
@@ -620,7 +619,7 @@ def _referred_draw(params: Params, side, u) -> dict[str, float]:
     (:attr:`~fjr_opt.params.MotorSide.tied`) takes ``k_t``'s draw for both.
     """
     v = {}
-    for f, uk in zip(_SIDE_FIELDS, u):
+    for f, uk in zip(MotorSide.FIELDS, u):
         q = getattr(side, f)
         v[f] = float(q.lo + uk * (q.hi - q.lo)) if q.hi > q.lo else float(q.nominal)
     if side.tied:
@@ -1493,7 +1492,8 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
                     f"single runs",
                     {"crosscheck": cc.to_dict(), "step": num["step"]})
     t_cc = time.perf_counter() - t_cc
-    run_groups = [g for g, src in zip(groups, same) if src is None]
+    ran = [i for i, src in enumerate(same) if src is None]
+    run_groups = [groups[i] for i in ran]
     plan = Plan(p, dict(gains), tuple(run_groups), default_jit(run_groups, float(gains["sample_time"]), spec.jit),
                 spec.threads)
     bar = Progress(enabled=spec.progress) if progress is None else None
@@ -1505,7 +1505,6 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         if bar is not None:
             bar.close()
     # back to every group: the repeated ones take their source's runs
-    ran = [i for i, src in enumerate(same) if src is None]
     n_s = len(samples)
     per = {gi: (list(out.metrics[j * n_s:(j + 1) * n_s]), out.envelopes[j]) for j, gi in enumerate(ran)}
     metrics_all, env_all = [], []

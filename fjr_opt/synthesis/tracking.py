@@ -12,9 +12,8 @@ feed-forward is sized to ``V_lim - mu`` and to the current
 ``kappa (i_lim - min(mu / R, mu i_lim / V_lim))``, ``kappa`` the weakest
 torque constant planned for over the nominal one (:func:`torque_margin`: a
 weaker motor needs ``1 / kappa`` times the current to follow the same
-reference), and the
-vibration signal gets what the two leave, so the three together never
-exceed ``V_lim``.
+reference), and the vibration signal gets what the two leave, so the three
+together never exceed ``V_lim``.
 
 The certificate: robust exponential decay of the tracking-error dynamics of
 the design model on an ellipsoid ``E = {e^T P e <= 1}``, with the §4
@@ -190,9 +189,10 @@ def torque_margin(params: Params) -> float:
     ``1 - sqrt(sum tol_i^2)`` over the relative lower tolerances of the
     factors of ``K_m,out``: for a motor-side file ``k_t``, ``eta_gear`` and
     ``eta_motor`` (independent catalogue tolerances, stacked root-sum-square),
-    else (or when ``K_m`` was replaced after loading) ``K_m``'s own. A motor whose torque constant is ``kappa`` times the
-    nominal needs ``1 / kappa`` times the current to follow the same
-    reference. 1 without a tolerance.
+    else (or when ``K_m`` was replaced after loading) ``K_m``'s own. A
+    motor whose torque constant is ``kappa`` times the nominal needs
+    ``1 / kappa`` times the current to follow the same reference. 1 without
+    a tolerance.
     """
     side = params.motor_side
     qs = ((side.torque_constant, side.gear_efficiency, side.motor_efficiency)
@@ -484,10 +484,10 @@ def _forked_chains(sh: _Shared, chains, progress) -> tuple:
     q = ctx.Queue() if progress is not None else None
     _FORKED.update(shared=sh, queue=q)
 
-    def drain(wait: float) -> bool:
-        """Pass on one record if one comes within ``wait`` seconds; False if none came."""
+    def drain(timeout: float) -> bool:
+        """Pass on one record if one comes within ``timeout`` seconds; False if none came."""
         try:
-            progress(q.get(timeout=wait))
+            progress(q.get(timeout=timeout))
             return True
         except queue.Empty:
             return False
