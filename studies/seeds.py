@@ -38,8 +38,9 @@ def _move(r) -> tuple[float, float]:
 
 
 def _criterion(failure: str) -> str:
-    """The criterion a failure text names (its first word: settling, overshoot, |sse|, ...)."""
-    return failure.split()[0]
+    """The criterion a failure text names: its first word (settling, overshoot, |sse|, |i_a|), or two for "max e'Pe"."""
+    words = failure.split()
+    return " ".join(words[:2]) if words[0] == "max" else words[0]
 
 
 def main(argv=None) -> int:
@@ -85,8 +86,9 @@ def main(argv=None) -> int:
     record(dirs, "seeds", "The verify bar over independent Monte-Carlo draws (seeds)",
            list(rows[0]), rows, [png],
            notes=[f"Gain file {gain_path} (the default DesignSpec(), synthesised in {wall:.1f} s); verify with "
-                  "its defaults (the file's moves, 4 random moves, vibration on and off, the nominal plant) "
-                  "and --seed S: a seed draws both the parameter samples and the random moves.",
+                  f"its defaults (the file's moves, {VerifySpec().random_moves} random moves, vibration on and "
+                  "off, the nominal plant) and --seed S: a seed draws both the parameter samples and the random "
+                  "moves.",
                   f"Over the seeds {total} of {runs} runs fail ({100 * total / runs:.2g} %); "
                   f"{sum(r['exit code'] == 0 for r in rows)} of {len(rows)} seeds pass the bar "
                   "(exit 0). Seed 0 is the README's command."],
