@@ -49,16 +49,19 @@ def test_package_exports_resolve():
 
 
 def test_seeds_study(tmp_path):
+    from fjr_opt.verify import VerifySpec
+
     res, out = _run("seeds", tmp_path)
     rows = res["rows"]
     assert [r["seed"] for r in rows] == [0, 1]
+    doc = json.loads((tmp_path / "gains" / "seeds_tracking.json").read_text())
+    moves = len(doc["tracking"]["moves"]) + VerifySpec().random_moves
     for r in rows:
-        # every run of the file's 12 moves and 4 random ones, vibration on and off, samples + the nominal plant
-        assert r["runs"] == (r["samples"] + 1) * 16 * 2
+        # every run of the file's moves and the random ones, vibration on and off, samples + the nominal plant
+        assert r["runs"] == (r["samples"] + 1) * moves * 2
         counted = 0 if r["failing moves (runs)"] == "-" else sum(
             int(part.rsplit("(", 1)[1].rstrip(")")) for part in r["failing moves (runs)"].split("; "))
         assert counted == r["failed runs"]
         assert (r["exit code"] == 0) == (r["failed runs"] == 0)
         assert 1.0 < r["worst settling / T_min"] < 3.0
         assert f"seed {r['seed']}: {r['runs'] - r['failed runs']}/{r['runs']} runs pass" in out
-    assert (tmp_path / "gains" / "seeds_tracking.json").exists()
