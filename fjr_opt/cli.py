@@ -505,7 +505,8 @@ def _cmd_verify(args) -> int:
         samples=args.samples, seed=args.seed, duration=args.duration,
         dither=tuple({"on": True, "off": False}[d] for d in args.dither_runs.split(",")),
         payload=args.payload, max_settling_time=args.max_settling, max_overshoot=args.max_overshoot,
-        max_steady_state_error=math.radians(args.max_sse), max_current=args.max_current,
+        max_steady_state_error=math.radians(args.max_sse), sse_floor_counts=args.sse_floor_counts,
+        max_current=args.max_current,
         check_certificate=not args.skip_certificate, threads=args.threads,
         jit=False if args.no_jit else None, progress=args.progress, include_nominal=not args.no_nominal,
         workers=args.workers, scheduler=args.scheduler, scheduler_timeout=args.scheduler_timeout,
@@ -632,7 +633,11 @@ def _register_simulate_verify(sub) -> None:
     sp.add_argument("--max-overshoot", type=_nonneg_float, default=None, metavar="PCT",
                     help="overshoot bound (default 2 %% for a tracking gain file, 5 %% for a set-point one)")
     sp.add_argument("--max-sse", type=_nonneg_float, default=0.1, metavar="DEG",
-                    help="steady-state error bound, mean over the last second (default 0.1 deg)")
+                    help="steady-state error bound, mean over the last second (default 0.1 deg; never below "
+                         "one count of the gain file's encoder, see --sse-floor-counts)")
+    sp.add_argument("--sse-floor-counts", type=_nonneg_float, default=1.0, metavar="N",
+                    help="the steady-state error bound is at least N encoder counts (default 1; 0: the "
+                         "--max-sse bound alone)")
     sp.add_argument("--max-current", type=_pos_float, default=None, metavar="A",
                     help="|i_a| bound (default the gain file's current_limit)")
     sp.add_argument("--no-nominal", action="store_true", help="do not add the nominal plant to the samples")

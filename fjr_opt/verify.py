@@ -30,6 +30,10 @@ Pass criteria of one run of the set-point law (defaults, each changeable):
 ``max_steady_state_error`` = 0.1°
     Mean error over the last second: the project's bar, about one count of
     the 4096-count encoder (0.088°), i.e. the best a quantised loop can hold.
+    On a coarser encoder the bound is one count of it
+    (:data:`SSE_FLOOR_COUNTS`; 0.18° at 2048 counts, 0.35° at 1024): the
+    loop cannot see an error inside the count it reads, and a limit cycle of
+    +-1 count around the target averages anywhere within it.
 ``max_current`` = the gain file's ``current_limit``
     The voltage is bounded by the ±24 V clip by construction, so the
     current is what must be checked: ``max |i_a|`` over every integration
@@ -50,7 +54,7 @@ mounted. Its criteria (DESIGN §8):
     2 % settling within 2 ``T_min`` of the move, ``T_min`` its minimum time on
     the nominal plant (:func:`min_times`, :func:`fjr_opt.mintime.min_time_step`).
 ``max_overshoot`` = 2 %
-``max_steady_state_error`` = 0.1 deg with the vibration signal on
+``max_steady_state_error`` = 0.1 deg (or one encoder count, whichever is larger) with the vibration signal on
     Without it, Coulomb friction and the integrator may hunt around the
     target (the paper's reason for the vibration signal): reported, not
     judged (``sse_with_vibration_only``).
@@ -116,6 +120,8 @@ __all__ = [
     "min_times",
     "TRACKING_MAX_OVERSHOOT",
     "SETPOINT_MAX_OVERSHOOT",
+    "SSE_FLOOR_COUNTS",
+    "sse_floor",
     "VerifySpec",
     "RunRecord",
     "Envelope",
@@ -134,6 +140,9 @@ __all__ = [
 #: Overshoot bounds (%) of the two laws' verification (DESIGN §8 for the tracking law).
 TRACKING_MAX_OVERSHOOT = 2.0
 SETPOINT_MAX_OVERSHOOT = 5.0
+#: The steady-state error bound is never below this many encoder counts: the
+#: loop cannot see an error inside the count it reads (:func:`sse_floor`).
+SSE_FLOOR_COUNTS = 1.0
 #: Random verification moves: the first half are small steps of this size range (rad).
 SMALL_MOVE = (math.radians(1.0), math.radians(10.0))
 #: A tracking run lasts at least ``settling_ratio * T_min + MOVE_MARGIN`` s after its last
@@ -310,7 +319,11 @@ class VerifySpec:
         % of the step; default 2 % for the tracking law (the bar of DESIGN
         §8), 5 % for the set-point law.
     max_steady_state_error : float
-        rad.
+        rad. A run passes when its ``|sse|`` is within this or
+        ``sse_floor_counts`` encoder counts, whichever is larger.
+    sse_floor_counts : float
+        The steady-state error bound's floor in counts of the gain file's
+        encoder (default :data:`SSE_FLOOR_COUNTS` = 1; 0 disables it).
     max_current : float, optional
         A; default the gain file's ``current_limit``.
     moves : tuple of (float, float), optional
@@ -395,6 +408,7 @@ class VerifySpec:
     max_settling_time: float = 15.0
     max_overshoot: float | None = None
     max_steady_state_error: float = math.radians(0.1)
+    sse_floor_counts: float = SSE_FLOOR_COUNTS
     max_current: float | None = None
     moves: tuple | None = None
     random_moves: int = 4
@@ -432,7 +446,7 @@ class VerifySpec:
             raise SimulationError("dither: give at least one setting (True and/or False)")
         set_(self, "dither", di)
         for name in ("max_settling_time", "max_overshoot", "max_steady_state_error", "settling_ratio",
-                     "max_level"):
+                     "max_level", "sse_floor_counts"):
             v = getattr(self, name)
             if v is None and name == "max_overshoot":
                 continue
@@ -509,6 +523,8 @@ class VerifySpec:
             "max_overshoot": float(self.max_overshoot if self.max_overshoot is not None
                                    else TRACKING_MAX_OVERSHOOT if tracking else SETPOINT_MAX_OVERSHOOT),
             "max_steady_state_error": self.max_steady_state_error,
+            "sse_floor": sse_floor(float(gains["estimator"]["encoder_counts"]), self.sse_floor_counts),
+            "sse_floor_counts": float(self.sse_floor_counts),
             "max_current": float(self.max_current if self.max_current is not None else gains["current_limit"]),
         }
         if tracking:
@@ -1058,7 +1074,7 @@ class VerificationReport:
         c = self.criteria
         lines.append("")
         lines.append(f"criteria: settling <= {c['max_settling_time']:g} s, overshoot <= {c['max_overshoot']:g} %, "
-                     f"|sse| <= {math.degrees(c['max_steady_state_error']):.3g} deg, "
+                     f"|sse| <= {_sse_text(c)}, "
                      f"|i_a| <= {c['max_current']:g} A, no divergence")
         return "\n".join(lines + self._tail())
 
@@ -1090,7 +1106,7 @@ class VerificationReport:
         lines.append(f"criteria: settling <= {c['settling_ratio']:g} T_min of the move (the minimum-time limit on the "
                      f"nominal plant), overshoot <= {c['max_overshoot']:g} % (or {BAND_FLOOR_COUNTS:g} encoder "
                      f"counts, whichever is larger), "
-                     f"|sse| <= {math.degrees(c['max_steady_state_error']):.3g} deg"
+                     f"|sse| <= {_sse_text(c)}"
                      + (" with the vibration signal on (reported without it: friction and the integrator may hunt)"
                         if c.get("sse_with_vibration_only") else "")
                      + f", |i_a| <= {c['max_current']:g} A, e'Pe <= {c['max_level']:g} on the nominal run (inside the certified ellipsoid E; the "
@@ -1352,6 +1368,28 @@ def _check_memory(spec: VerifySpec, params: Params, gains: Mapping, *, groups: i
 # ---------------------------------------------------------------------------
 # verify
 # ---------------------------------------------------------------------------
+def sse_floor(encoder_counts: float, counts: float = SSE_FLOOR_COUNTS) -> float:
+    """The steady-state error bound's floor (rad): ``counts`` counts of the encoder (0 if ideal)."""
+    return counts * 2.0 * math.pi / encoder_counts if encoder_counts > 0 else 0.0
+
+
+def sse_limit(crit: Mapping) -> float:
+    """The ``|sse|`` bound in force (rad): ``max_steady_state_error`` or the encoder floor, the larger."""
+    return max(float(crit["max_steady_state_error"]), float(crit.get("sse_floor", 0.0)))
+
+
+def _counts(c: Mapping) -> str:
+    n = float(c.get("sse_floor_counts", SSE_FLOOR_COUNTS))
+    return f"{n:g} encoder count{'' if n == 1 else 's'}"
+
+
+def _sse_text(c: Mapping) -> str:
+    own = f"{math.degrees(c['max_steady_state_error']):.3g} deg"
+    if not (c.get("sse_floor", 0.0) > c["max_steady_state_error"]):
+        return own
+    return own + f" (or {_counts(c)}, {math.degrees(c['sse_floor']):.3g} deg, whichever is larger)"
+
+
 def _judge(m, crit: Mapping, t_min: float | None = None, on_E: bool = True, dither: bool = True) -> tuple[str, ...]:
     f = []
     if m.diverged:
@@ -1372,10 +1410,12 @@ def _judge(m, crit: Mapping, t_min: float | None = None, on_E: bool = True, dith
         over_bound = max(over_bound, 100.0 * crit["overshoot_floor"] / abs(m.step))
     if m.overshoot > over_bound:
         f.append(f"overshoot {m.overshoot:.2f} % > {over_bound:.3g} %")
+    sse_bound = sse_limit(crit)
     if ((dither or not crit.get("sse_with_vibration_only"))
-            and not (abs(m.steady_state_error) <= crit["max_steady_state_error"])):
+            and not (abs(m.steady_state_error) <= sse_bound)):
         f.append(f"|sse| {math.degrees(abs(m.steady_state_error)):.3f} deg > "
-                 f"{math.degrees(crit['max_steady_state_error']):.3g} deg")
+                 f"{math.degrees(sse_bound):.3g} deg"
+                 + (f" ({_counts(crit)})" if sse_bound > crit["max_steady_state_error"] else ""))
     if not (m.peak_current <= crit["max_current"]):
         f.append(f"|i_a| {m.peak_current:.2f} A > {crit['max_current']:g} A")
     return tuple(f)

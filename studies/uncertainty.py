@@ -57,7 +57,7 @@ from fjr_opt.gainfile import gains_to_dict, write_gainfile
 from fjr_opt.params import load_params
 from fjr_opt.simulate import Scenario, resolve_friction, simulate_batch
 from fjr_opt.synthesis import DEFAULT_STEPS, DesignSpec, synthesize
-from fjr_opt.verify import VerifySpec, certificate_status, overrides_for, sample_parameters
+from fjr_opt.verify import VerifySpec, certificate_status, overrides_for, sample_parameters, sse_limit
 
 NAME = "uncertainty"
 LEVEL = "worst max e'Pe along the run"
@@ -143,7 +143,7 @@ def _judge(m, crit) -> bool:
     if m.diverged:
         return False
     return (m.settling_time <= crit["max_settling_time"] and m.overshoot <= crit["max_overshoot"]
-            and abs(m.steady_state_error) <= crit["max_steady_state_error"]
+            and abs(m.steady_state_error) <= sse_limit(crit)
             and m.peak_current <= crit["max_current"])
 
 
@@ -214,7 +214,7 @@ def main(argv=None) -> int:
     # both designs are judged by the same criteria here: the set-point law's (verify judges a tracking
     # file on moves against T_min and E instead); the limits they share must agree
     tcrit = VerifySpec().criteria(tdoc)
-    shared = ("max_steady_state_error", "max_current")
+    shared = ("max_steady_state_error", "sse_floor", "max_current")
     if any(tcrit[k] != crit[k] for k in shared):
         raise SystemExit(f"uncertainty: the two gain files give different limits ({crit} / {tcrit})")
     tcert = certificate_status(tdoc)
@@ -304,7 +304,7 @@ def main(argv=None) -> int:
                  "error.")
     notes.append(f"Certificates of the gain files re-checked: set-point {cert['status']}, tracking "
                  f"{tcert['status']}. Pass criteria (both): settling <= {crit['max_settling_time']:g} s, overshoot <= "
-                 f"{crit['max_overshoot']:g} %, |sse| <= {math.degrees(crit['max_steady_state_error']):.3g} deg, "
+                 f"{crit['max_overshoot']:g} %, |sse| <= {math.degrees(sse_limit(crit)):.3g} deg, "
                  f"|i_a| <= {crit['max_current']:g} A.")
     for law in ("set-point", "tracking"):
         r = row_of(law, "Table 1-2")

@@ -16,6 +16,7 @@ import sys
 import numpy as np
 import pytest
 
+from fjr_opt.errors import SimulationError
 from fjr_opt.mintime import min_time_step
 from fjr_opt.plant import STATES
 from fjr_opt.simulate import BAND_FLOOR_COUNTS, Scenario, compute_metrics, error_levels, simulate
@@ -245,6 +246,8 @@ def test_cli_verify_of_a_tracking_file_takes_moves(tmp_path, tracking_design):
     assert [round(r["start_deg"]) for r in rep["runs"]] == [0, -45]
     bad = _cli("verify", str(g), "--moves", "10:10")
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and "FROM:TO" in bad.stderr
+    bad = _cli("verify", str(g), "--sse-floor-counts", "-1")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr and "--sse-floor-counts" in bad.stderr
     sim = _cli("simulate", str(g), "--setpoint", "30", "--duration", "6")
     assert sim.returncode == 0, sim.stderr
     line = [ln for ln in sim.stdout.splitlines() if "max e'Pe" in ln][0]
@@ -253,14 +256,52 @@ def test_cli_verify_of_a_tracking_file_takes_moves(tmp_path, tracking_design):
 
 def test_the_steady_state_error_is_judged_with_the_vibration_signal_on_only(gdoc):
     rep = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=0, dither=(True, False),
-                                 max_steady_state_error=1e-12))
+                                 max_steady_state_error=1e-12, sse_floor_counts=0.0))
     on = [r for r in rep.runs if r.dither][0]
     off = [r for r in rep.runs if not r.dither][0]
     assert any("|sse|" in f for f in on.failures)
     assert not any("|sse|" in f for f in off.failures) and abs(off.metrics.steady_state_error) > 1e-12
     strict = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=0, dither=(False,),
-                                    max_steady_state_error=1e-12, sse_with_vibration_only=False))
+                                    max_steady_state_error=1e-12, sse_with_vibration_only=False,
+                                    sse_floor_counts=0.0))
     assert any("|sse|" in f for f in strict.runs[0].failures)
+
+
+def test_the_steady_state_error_bound_is_never_below_one_count_of_the_files_encoder(gdoc):
+    """0.1 deg is about one count of a 4096-count encoder; on a coarser one the bound is one count."""
+    import copy
+
+    from fjr_opt.verify import SSE_FLOOR_COUNTS, sse_floor, sse_limit
+
+    fine = VerifySpec(samples=0).criteria(gdoc)
+    assert gdoc["estimator"]["encoder_counts"] == 4096
+    assert sse_limit(fine) == pytest.approx(D(0.1))  # one count (0.088 deg) is below 0.1 deg
+    coarse = copy.deepcopy(gdoc)
+    coarse["estimator"]["encoder_counts"] = 1024.0
+    q = 2 * math.pi / 1024
+    c = VerifySpec(samples=0).criteria(coarse)
+    assert SSE_FLOOR_COUNTS == 1.0 and sse_floor(1024.0) == pytest.approx(q)
+    assert c["sse_floor"] == pytest.approx(q) and sse_limit(c) == pytest.approx(q)
+    assert sse_limit(VerifySpec(samples=0, sse_floor_counts=0.0).criteria(coarse)) == pytest.approx(D(0.1))
+    assert sse_limit(VerifySpec(samples=0, sse_floor_counts=2.0).criteria(coarse)) == pytest.approx(2 * q)
+    # a lab run on the coarse encoder: the move back to 0 rests a fraction of a count off, above 0.1 deg
+    kw = dict(moves=((D(45), 0.0),), samples=0, dither=(True,), max_level=math.inf)
+    floored = verify(coarse, _run_args(**kw)).runs[0]
+    sse = abs(floored.metrics.steady_state_error)
+    assert D(0.1) < sse < q
+    assert not any("|sse|" in f for f in floored.failures)
+    strict = verify(coarse, _run_args(sse_floor_counts=0.0, **kw)).runs[0]
+    assert strict.metrics.steady_state_error == floored.metrics.steady_state_error
+    assert [f for f in strict.failures if "|sse|" in f] == [f"|sse| {math.degrees(sse):.3f} deg > 0.1 deg"]
+    assert D(0.1) < 0.3 * q < sse  # a floor between 0.1 deg and the run's error names itself
+    rep = verify(coarse, _run_args(sse_floor_counts=0.3, **kw))
+    assert [f for f in rep.runs[0].failures if "|sse|" in f] == [
+        f"|sse| {math.degrees(sse):.3f} deg > {math.degrees(0.3 * q):.3g} deg (0.3 encoder counts)"]
+    assert f"|sse| <= 0.1 deg (or 0.3 encoder counts, {math.degrees(0.3 * q):.3g} deg, whichever is larger)" \
+        in rep.table()
+    assert "whichever is larger) with the vibration" not in verify(gdoc, _run_args(**kw)).table()
+    with pytest.raises(SimulationError, match="sse_floor_counts"):
+        VerifySpec(samples=0, sse_floor_counts=-1.0)
 
 
 def test_simulate_csv_and_figure_of_a_tracking_run_carry_e_P_e(gdoc, params, tmp_path):
