@@ -57,11 +57,17 @@ __all__ = [
     "MoveTable",
     "size_moves",
     "move_peaks",
+    "CRUISE_MAX",
 ]
 
 #: Coefficients (ascending powers) of the 9th-order smooth step
 #: ``S(s) = 126 s^5 - 420 s^6 + 540 s^7 - 315 s^8 + 70 s^9``.
 SMOOTHSTEP: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 126.0, -420.0, 540.0, -315.0, 70.0)
+
+#: Longest cruise (s) :func:`size_moves` tries before it calls a move infeasible. Its search starts
+#: at 10 s and lengthens the cruise 4 times at a time only where no rise time fits the budget (a weak
+#: drive or a heavy link: the paper's robot on a 12 V drive needs about 14 s for 169 deg at 0.2 kg).
+CRUISE_MAX = 640.0
 
 
 def _deriv(c: np.ndarray) -> np.ndarray:
@@ -370,6 +376,13 @@ def size_moves(p: np.ndarray, setpoints: tuple[float, float], v_budget: float, i
             c_hi = np.full(cand.shape, 10.0)
             c_lo, steps = np.maximum(0.25 * prev_c, 1e-4)[..., None] * np.ones(cand.shape), 8
         ok_hi = feasible(d, cand, c_hi)
+        # a weak drive (or a heavy link) may need a longer cruise than the search's 10 s at some nodes:
+        # lengthen it there, 4 times at a time, up to CRUISE_MAX
+        stuck = ~ok_hi.any(axis=2)
+        while stuck.any() and c_hi[stuck].max() < CRUISE_MAX:
+            c_hi = np.where(stuck[..., None], np.minimum(4.0 * c_hi, CRUISE_MAX), c_hi)
+            ok_hi = feasible(d, cand, c_hi)
+            stuck = ~ok_hi.any(axis=2)
         for _ in range(steps):
             mid = np.sqrt(c_lo * c_hi)
             ok = feasible(d, cand, mid)
@@ -378,11 +391,17 @@ def size_moves(p: np.ndarray, setpoints: tuple[float, float], v_budget: float, i
         tot = np.where(ok_hi, cand + c_hi, np.inf)
         k = np.argmin(tot, axis=2)
         if not np.all(np.isfinite(np.take_along_axis(tot, k[..., None], 2))):
-            bad = np.argwhere(~np.isfinite(np.take_along_axis(tot, k[..., None], 2))[..., 0])[0]
+            c, t = np.argwhere(~np.isfinite(np.take_along_axis(tot, k[..., None], 2))[..., 0])[0]
+            slow_a, slow_c = float(cand[c, t].max()), float(c_hi[c, t].max())
+            V, i = move_peaks(p, starts3[t], d, slow_a, slow_c, tuple(fr[c]), pl[c], 6 * n_time)
+            what = ("the spring cannot carry the torque this move needs at this payload (no spring "
+                    "deflection gives it); narrow the setpoint range or the payload range" if not np.all(np.isfinite(V) & np.isfinite(i)) else
+                    f"the slowest move tried needs {float(V.max()):.3g} V and {float(i.max()):.3g} A: the load "
+                    "at rest (gravity, friction) uses up the budget")
             raise ModelError(
-                f"no move of {math.degrees(d):.4g} deg from {math.degrees(thg[bad[1]]):.4g} deg keeps the "
-                f"feed-forward within {v_budget:.3g} V and {i_budget:.3g} A, even taking 14 s: the rest "
-                "load uses up the budget")
+                f"no move of {math.degrees(d):.4g} deg from {math.degrees(thg[t]):.4g} deg (payload "
+                f"{pl[c]:g} kg) keeps the feed-forward within {v_budget:.3g} V and {i_budget:.3g} A, even "
+                f"taking {slow_a + slow_c:.3g} s: {what}")
         T_a[:, :, j] = np.take_along_axis(cand, k[..., None], 2)[..., 0]
         T_c[:, :, j] = np.take_along_axis(c_hi, k[..., None], 2)[..., 0]
         prev, prev_c = T_a[:, :, j], T_c[:, :, j]

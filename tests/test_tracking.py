@@ -226,6 +226,50 @@ def test_the_move_tables_hold_the_certificates_denser_grid_at_another_feedback_b
     assert rep.values["V_ff max"] <= 24.0 - 4.5
 
 
+def _paper_variant(edit):
+    from pathlib import Path
+
+    d = tomllib.loads((Path(__file__).resolve().parents[1] / "models" / "ahar_lab_fjr.toml").read_text())
+    edit(d)
+    return params_from_dict(d)
+
+
+def test_a_weak_drive_gets_longer_moves_not_a_refusal(monkeypatch):
+    """The paper's robot on a 12 V drive: the 169 deg moves at 0.2 kg need a cruise beyond the first 10 s."""
+    import fjr_opt.reference as R
+    from fjr_opt.errors import ModelError
+
+    p12 = _paper_variant(lambda d: d["drive"]["voltage_limit"].update(value=12.0))
+    p_nom = param_vector(p12, "no_vibration")
+    fr = tuple(float(getattr(p12.friction["no_vibration"], k).nominal) for k in ("beta", "A", "B", "C"))
+    sp, v_b, i_b = (-150 * DEG, 150 * DEG), 8.73, 3.45
+    (table,) = R.size_moves(p_nom, sp, v_b, i_b, cases=[(fr, 0.2)])
+    assert max(max(r) for r in table.T_c) > 10.0
+    assert table.checked_moves > 0 and table.v_peak <= v_b and table.i_peak <= i_b
+    # with the old 10 s ceiling the same table is refused, and the message says what the slowest move needs
+    monkeypatch.setattr(R, "CRUISE_MAX", 10.0)
+    with pytest.raises(ModelError, match=r"the slowest move tried needs [0-9.]+ V and [0-9.]+ A: the load at rest"):
+        R.size_moves(p_nom, sp, v_b, i_b, cases=[(fr, 0.2)])
+
+
+def test_a_spring_that_cannot_hold_the_payload_is_named_as_the_reason():
+    """A soft softening spring (a1 = 1 N m/rad, a3 < 0) cannot carry 0.2 kg near +-125 deg at any speed."""
+    from fjr_opt.errors import ModelError
+    from fjr_opt.reference import size_moves
+
+    def soft(d):
+        for k, v in (("a1", 1.0), ("a1_pos", 1.02), ("a1_neg", 0.98)):
+            d["spring"][k].update(value=v)
+
+    ps = _paper_variant(soft)
+    fr = tuple(float(getattr(ps.friction["no_vibration"], k).nominal) for k in ("beta", "A", "B", "C"))
+    with pytest.raises(ModelError, match="the spring cannot carry the torque this move needs at this payload"):
+        size_moves(param_vector(ps, "no_vibration"), (-150 * DEG, 150 * DEG), 17.5, 3.1, cases=[(fr, 0.2)])
+    # at 90 deg and no payload it holds: the same spring sizes a table
+    (t,) = size_moves(param_vector(ps, "no_vibration"), (-90 * DEG, 90 * DEG), 17.5, 3.1, cases=[(fr, 0.0)])
+    assert t.checked_moves > 0 and t.v_peak <= 17.5
+
+
 # ---------------------------------------------------------------------------
 # robust over the motor's tolerances (spec.robust)
 # ---------------------------------------------------------------------------
