@@ -946,6 +946,11 @@ class VerificationReport:
     undeclared : tuple of dict
         Tracking law: the robustness row of a payload mounted but not declared
         (:func:`_undeclared_runs`), reported and not part of the verdict.
+    encoder : dict or None
+        Tracking law, when a nominal run leaves ``E``: the worst such run
+        again with ideal encoders (:func:`_encoder_diagnosis`), which says
+        whether the encoder's quantisation drove it out. Not part of the
+        verdict.
     """
 
     spec: VerifySpec
@@ -960,6 +965,7 @@ class VerificationReport:
     execution: Mapping = field(default_factory=dict)
     numerics: Mapping = field(default_factory=dict)
     undeclared: tuple = ()
+    encoder: Mapping | None = None
 
     @property
     def tracking(self) -> bool:
@@ -1030,6 +1036,7 @@ class VerificationReport:
             "samples": list(self.samples),
             "runs": [r.to_dict() for r in self.runs],
             "undeclared_payload": list(self.undeclared),
+            "encoder_diagnosis": None if self.encoder is None else dict(self.encoder),
         })
 
     def json_text(self) -> str:
@@ -1126,6 +1133,8 @@ class VerificationReport:
                          f"{_cell(u['settling_ratio'], '.2f')} T_min, overshoot {_cell(m['overshoot'], '.2f')} %, "
                          f"e'Pe max {_cell(m['max_level'], '.3g')}"
                          + ("" if u["would_pass"] else f" (would fail: {'; '.join(u['failures'])})"))
+        if self.encoder is not None:
+            lines.append(_encoder_text(self.encoder))
         return "\n".join(lines + self._tail())
 
     def _tail(self) -> list[str]:
@@ -1563,12 +1572,13 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
                                 mv[0] if tracking else None)
                  for g, e, (mv, _) in zip(groups, env_all, runs_of))
     undeclared = _undeclared_runs(p, gains, spec, tmins, crit) if tracking and spec.undeclared else ()
+    encoder = _encoder_diagnosis(p, gains, runs, runs_of, crit) if tracking else None
     return VerificationReport(
         spec=spec, criteria=crit, certificate=cert, runs=tuple(runs), samples=tuple(samples),
         envelopes=envs, model={"name": p.name, "source": p.source, "sha256": p.sha256},
         elapsed=time.perf_counter() - t0, gains_checksum=str(gains.get("checksum", "")),
         execution=out.execution, numerics={"groups": numerics, "crosscheck_seconds": t_cc},
-        undeclared=undeclared,
+        undeclared=undeclared, encoder=encoder,
     )
 
 
@@ -1613,6 +1623,54 @@ def _repeated_groups(groups, gains: Mapping, params: Params) -> list:
 def _least_decay_rate(gains: Mapping) -> float:
     """The least certified decay rate over a tracking file's payload bands (1/s)."""
     return min(float(b["certificate"]["decay_rate"]) for b in gains["bands"])
+
+
+def _encoder_diagnosis(p: Params, gains: Mapping, runs, runs_of, crit: Mapping) -> dict | None:
+    """Why a nominal run left ``E``: the worst such run again with ideal encoders (not part of the verdict).
+
+    ``E`` is certified for the loop on the true state; the lab's loop reads
+    quantised angles and differentiates them through its velocity filter, so
+    one count of a coarse encoder can step the speed estimate by more than
+    ``E``'s extent on the speeds. When the same run with ideal encoders stays
+    inside ``E`` the quantisation drove it out, and the remedy is the
+    encoder or the velocity filter (``[controller] velocity_filter_cutoff``),
+    not the design. None when no nominal run leaves ``E`` or the encoder is
+    ideal already.
+    """
+    from .simulate import simulate
+
+    counts = float(gains["estimator"]["encoder_counts"])
+    out = [r for r in runs if r.sample == 0 and any("max e'Pe" in f for f in r.failures)]
+    if not out or not (counts > 0 and math.isfinite(counts)):
+        return None
+    worst = max(out, key=lambda r: r.metrics.max_level)
+    sc = next(sc for (a, sp), sc in runs_of if a == worst.start and sp == worst.setpoint
+              and bool(sc.dither) == worst.dither)
+    ideal = simulate(p, gains, replace(sc, encoder_counts=math.inf)).metrics
+    q = 2.0 * math.pi / counts
+    fc = float(gains["estimator"]["velocity_filter_cutoff"])
+    Ts = float(gains["sample_time"])
+    # one count's step of the filtered difference's speed estimate (first-order low pass, rad/s)
+    speed_step = q / Ts * (1.0 - math.exp(-2.0 * math.pi * fc * Ts))
+    return {"runs_outside": len(out), "start_deg": math.degrees(worst.start),
+            "setpoint_deg": math.degrees(worst.setpoint), "dither": worst.dither,
+            "max_level": worst.metrics.max_level, "max_level_ideal": ideal.max_level,
+            "quantisation": bool(ideal.max_level <= crit["max_level"]), "encoder_counts": counts,
+            "count_deg": math.degrees(q), "velocity_filter_cutoff": fc, "speed_step_per_count": speed_step}
+
+
+def _encoder_text(d: Mapping) -> str:
+    head = (f"encoder (diagnosis, not part of the verdict): {d['runs_outside']} nominal run"
+            f"{'s' if d['runs_outside'] != 1 else ''} left E; the worst, {d['start_deg']:.4g} -> "
+            f"{d['setpoint_deg']:.4g} deg, dither {'on' if d['dither'] else 'off'}, reaches e'Pe "
+            f"{d['max_level']:.3g}, and {d['max_level_ideal']:.3g} with ideal encoders")
+    if d["quantisation"]:
+        return (head + f": the encoder's quantisation drives it out (one count of a {d['encoder_counts']:g}-count "
+                f"encoder is {d['count_deg']:.3g} deg and steps the speed estimate by "
+                f"{d['speed_step_per_count']:.3g} rad/s through the {d['velocity_filter_cutoff']:g} Hz velocity "
+                "filter); the remedy is a finer encoder or a lower velocity_filter_cutoff in the model file's "
+                "[controller], not the design")
+    return head + ": it leaves E with ideal encoders too, so the quantisation is not the cause"
 
 
 def _undeclared_runs(p: Params, gains: Mapping, spec: VerifySpec, tmins: Mapping, crit: Mapping) -> tuple:

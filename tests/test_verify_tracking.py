@@ -304,6 +304,30 @@ def test_the_steady_state_error_bound_is_never_below_one_count_of_the_files_enco
         VerifySpec(samples=0, sse_floor_counts=-1.0)
 
 
+def test_a_nominal_run_driven_out_of_E_by_a_coarse_encoder_is_diagnosed_as_such(gdoc, tmp_path):
+    """1024 counts through a 25 Hz velocity filter: out of E; the same run with ideal encoders stays in."""
+    import copy
+
+    coarse = copy.deepcopy(gdoc)
+    coarse["estimator"]["encoder_counts"] = 1024.0
+    kw = dict(moves=((D(45), 0.0),), samples=0, dither=(True,))
+    rep = verify(coarse, _run_args(**kw))
+    d = rep.encoder
+    assert rep.runs[0].metrics.max_level > 1 and any("max e'Pe" in f for f in rep.runs[0].failures)
+    assert d["quantisation"] and d["max_level"] == rep.runs[0].metrics.max_level and d["max_level_ideal"] <= 1
+    q, Ts, fc = 2 * math.pi / 1024, gdoc["sample_time"], gdoc["estimator"]["velocity_filter_cutoff"]
+    assert d["speed_step_per_count"] == pytest.approx(q / Ts * (1 - math.exp(-2 * math.pi * fc * Ts)))
+    line = [ln for ln in rep.table().splitlines() if ln.startswith("encoder (diagnosis")]
+    assert len(line) == 1 and "the encoder's quantisation drives it out" in line[0]
+    assert rep.to_dict()["encoder_diagnosis"]["runs_outside"] == 1
+    assert not rep.passed  # a diagnosis, not a pardon
+    # ideal encoders: nothing to diagnose; a run that leaves E without the encoder's help is not blamed on it
+    assert verify(gdoc, _run_args(**kw)).encoder is None
+    strict = verify(gdoc, _run_args(max_level=1e-4, **kw))
+    assert strict.encoder is not None and not strict.encoder["quantisation"]
+    assert "it leaves E with ideal encoders too" in strict.table()
+
+
 def test_simulate_csv_and_figure_of_a_tracking_run_carry_e_P_e(gdoc, params, tmp_path):
     import csv
 
