@@ -82,8 +82,9 @@ def inverse(ref: Sequence, p, friction: Sequence | None = None, *, model: str = 
     Returns
     -------
     dict
-        ``theta1, dtheta1, theta2, dtheta2, ddtheta2, phi, i_a, V`` and
-        ``tau_motor`` (the motor torque needed), each shaped like the inputs.
+        ``theta1, dtheta1, theta2, dtheta2, ddtheta2, phi, i_a, V``,
+        ``tau_motor`` (the motor torque needed) and ``tau_link`` (the torque
+        the spring must pass to the link), each shaped like the inputs.
         Where the motor torque needed reaches ``K_m i_max`` (no current can
         give it) ``i_a`` and ``V`` are not finite (numpy) — the budget check
         treats that as over budget.
@@ -147,4 +148,4 @@ def inverse(ref: Sequence, p, friction: Sequence | None = None, *, model: str = 
         ia = tm / Km
         V = R * ia + Kb * w2
     return {"theta1": th, "dtheta1": d1, "theta2": th2, "dtheta2": w2, "ddtheta2": acc2, "phi": phi,
-            "i_a": ia, "V": V, "tau_motor": tm}
+            "i_a": ia, "V": V, "tau_motor": tm, "tau_link": tau}

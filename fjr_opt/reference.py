@@ -285,6 +285,27 @@ def move_peaks(p: np.ndarray, starts, deltas, T_a, T_c, frictions, payloads, n_t
     return V.reshape(shape), i.reshape(shape)
 
 
+def _no_torque(p, starts, delta, T_a, T_c, friction, payload, n_time) -> str:
+    """Why the feed-forward of the slowest moves is not finite: the spring or the motor cannot give the torque."""
+    from .plant import param_dict, spring_torque
+
+    s = np.linspace(0.0, 1.0, n_time)
+    st = np.asarray(starts, dtype=float).reshape(-1, 1)
+    ref = profile((T_a + T_c) * s[None, :], st, delta, T_a, T_c)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        f = inverse(ref, p, friction, model="full", payload=payload)
+        P = param_dict(p)
+        miss = np.abs(spring_torque(f["phi"], P["a1"], P["a3"], P["a5"]) - f["tau_link"])
+    held = np.nan_to_num(np.abs(f["tau_link"]), nan=0.0).max()
+    if not np.all(miss <= 1e-6 * (1.0 + np.abs(f["tau_link"]))):
+        return (f"the spring cannot pass the {held:.3g} N m the link needs at this payload (no spring "
+                "deflection gives it); narrow the setpoint range or the payload range")
+    need = np.nan_to_num(np.abs(f["tau_motor"]), nan=np.inf).max()
+    return (f"the motor cannot give the {need:.3g} N m the move needs at the gearbox output (its torque saturates "
+            f"at K_m i_max = {float(P['K_m'] * P['i_max']):.3g} N m); narrow the setpoint range or the payload "
+            "range, or use a stronger motor or gear")
+
+
 def size_moves(p: np.ndarray, setpoints: tuple[float, float], v_budget: float, i_budget: float, *,
                cases: Sequence[tuple[Sequence[float], float]], theta_nodes: int = 7, u_nodes: int = 9,
                n_time: int = 40, check: bool = True) -> tuple[MoveTable, ...]:
@@ -394,8 +415,8 @@ def size_moves(p: np.ndarray, setpoints: tuple[float, float], v_budget: float, i
             c, t = np.argwhere(~np.isfinite(np.take_along_axis(tot, k[..., None], 2))[..., 0])[0]
             slow_a, slow_c = float(cand[c, t].max()), float(c_hi[c, t].max())
             V, i = move_peaks(p, starts3[t], d, slow_a, slow_c, tuple(fr[c]), pl[c], 6 * n_time)
-            what = ("the spring cannot carry the torque this move needs at this payload (no spring "
-                    "deflection gives it); narrow the setpoint range or the payload range" if not np.all(np.isfinite(V) & np.isfinite(i)) else
+            what = (_no_torque(p, starts3[t], d, slow_a, slow_c, tuple(fr[c]), pl[c], 6 * n_time)
+                    if not np.all(np.isfinite(V) & np.isfinite(i)) else
                     f"the slowest move tried needs {float(V.max()):.3g} V and {float(i.max()):.3g} A: the load "
                     "at rest (gravity, friction) uses up the budget")
             raise ModelError(

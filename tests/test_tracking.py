@@ -226,12 +226,15 @@ def test_the_move_tables_hold_the_certificates_denser_grid_at_another_feedback_b
     assert rep.values["V_ff max"] <= 24.0 - 4.5
 
 
-def _paper_variant(edit):
+def _paper_variant(edit, model="ahar_lab_fjr.toml"):
+    import warnings
     from pathlib import Path
 
-    d = tomllib.loads((Path(__file__).resolve().parents[1] / "models" / "ahar_lab_fjr.toml").read_text())
+    d = tomllib.loads((Path(__file__).resolve().parents[1] / "models" / model).read_text())
     edit(d)
-    return params_from_dict(d)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a drive above the motor's rating
+        return params_from_dict(d)
 
 
 def test_a_weak_drive_gets_longer_moves_not_a_refusal(monkeypatch):
@@ -263,11 +266,26 @@ def test_a_spring_that_cannot_hold_the_payload_is_named_as_the_reason():
 
     ps = _paper_variant(soft)
     fr = tuple(float(getattr(ps.friction["no_vibration"], k).nominal) for k in ("beta", "A", "B", "C"))
-    with pytest.raises(ModelError, match="the spring cannot carry the torque this move needs at this payload"):
+    with pytest.raises(ModelError, match=r"the spring cannot pass the 1\.3[0-9] N m the link needs at this payload"):
         size_moves(param_vector(ps, "no_vibration"), (-150 * DEG, 150 * DEG), 17.5, 3.1, cases=[(fr, 0.2)])
     # at 90 deg and no payload it holds: the same spring sizes a table
     (t,) = size_moves(param_vector(ps, "no_vibration"), (-90 * DEG, 90 * DEG), 17.5, 3.1, cases=[(fr, 0.0)])
     assert t.checked_moves > 0 and t.v_peak <= 17.5
+
+
+def test_a_motor_too_weak_to_hold_the_link_is_named_as_the_reason():
+    """The SRV02 vertical link in its low gear (14:1): K_m i_max at the output is below the link's weight at 90 deg."""
+    from fjr_opt.errors import ModelError
+    from fjr_opt.reference import size_moves
+
+    ps = _paper_variant(lambda d: d["motor"]["gear_ratio"].update(value=14.0), "srv02_vertical_link.toml")
+    P = param_dict(param_vector(ps))
+    hold = (P["m_L"] / 2 + P["m_P"]) * P["g"] * P["l"]
+    assert hold > P["K_m"] * P["i_max"]  # the link at 90 deg with its nominal payload
+    fr = tuple(float(getattr(ps.friction["no_vibration"], k).nominal) for k in ("beta", "A", "B", "C"))
+    with pytest.raises(ModelError, match=r"the motor cannot give the [0-9.]+ N m .* saturates at K_m i_max = "
+                                         f"{P['K_m'] * P['i_max']:.3g} N m"):
+        size_moves(param_vector(ps, "no_vibration"), (-90 * DEG, 90 * DEG), 7.3, 0.6, cases=[(fr, 0.0)])
 
 
 # ---------------------------------------------------------------------------
