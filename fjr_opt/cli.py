@@ -888,6 +888,8 @@ def _tracking_summary(d, path, t_total: float) -> None:
           f"feed-forward current {law.i_budget:.3g} A of {g0.lab['current_limit']:g} A{_weakest(law)}; "
           f"tube {math.degrees(law.tube):g} deg; payload [{law.payload_range[0]:g}, {law.payload_range[1]:g}] kg "
           f"in {len(d.bands)} band(s)")
+    for note in d.law_notes:
+        print(f"  {note}")
     tab = law.tables["vibration"]
     durs = []
     for a, b in law.moves:
@@ -1098,7 +1100,8 @@ def _register_synthesize(sub) -> None:
                     help="tracking law: setpoints in [-DEG, DEG] (default: the model file's design.theta_max)")
     sp.add_argument("--feedback-budget", type=_pos_float, metavar="V",
                     help="tracking law: the feedback's share of the drive's voltage (default a quarter of the "
-                         "voltage limit: 6 V of 24 V; the feed-forward gets the rest)")
+                         "voltage limit: 6 V of 24 V, or a third, 5/12 or a half of it where a quarter has no "
+                         "certificate, which synthesize then says; the feed-forward gets the rest)")
     sp.add_argument("--tube", type=_pos_deg, metavar="DEG",
                     help="tracking law: half-width of the region around the reference where the sector bounds "
                          "are taken (default 5 deg)")

@@ -75,6 +75,12 @@ FF_SPACING = 0.5 * _DEG
 #: (DesignSpec.feedback_budget = None), and of the motor's current limit where
 #: that is the smaller share (the feed-forward is sized to the rest).
 FEEDBACK_SHARE = 0.25
+#: With the default budget (``feedback_budget = None``) and no certificate at :data:`FEEDBACK_SHARE`,
+#: the tracking design tries these larger shares in turn (a heavy payload's tolerances need more of
+#: the drive for the feedback: the paper's robot carrying up to 0.5 kg certifies at 10 V, not 6 V).
+FEEDBACK_SHARES_MORE: tuple[float, ...] = (1.0 / 3.0, 5.0 / 12.0, 0.5)
+#: The first words of the band note that records a raised default feedback budget.
+FEEDBACK_RAISED = "feedback budget raised"
 
 #: Default minimum damping ratio of the closed loop's poles (DesignSpec.damping): none.
 #: Measured with ``fjr-opt verify --samples 20`` on the three robots of models/:
@@ -208,7 +214,9 @@ class DesignSpec:
         Tracking law: the feedback's share of the drive's voltage ``mu`` (V);
         the feed-forward gets the rest, ``V_lim - mu``, and the vibration
         signal whatever the two leave. None (the default):
-        :data:`FEEDBACK_SHARE` of the voltage limit (6 V of a 24 V drive).
+        :data:`FEEDBACK_SHARE` of the voltage limit (6 V of a 24 V drive),
+        or, where no certificate exists with it, the first of
+        :data:`FEEDBACK_SHARES_MORE` that has one (each band's notes say so).
     tube : float
         Tracking law: the half-width ``rho`` of the region around the
         reference where the sector bounds are taken (rad), on ``theta1`` and
@@ -818,6 +826,11 @@ class TrackingDesign:
     @property
     def kind(self) -> str:
         return "tracking"
+
+    @property
+    def law_notes(self) -> tuple[str, ...]:
+        """Notes on the law as a whole (a raised default feedback budget), from the first band's notes."""
+        return tuple(n for n in self.bands[0].vertices.notes if n.startswith(FEEDBACK_RAISED))
 
     @property
     def spec(self) -> DesignSpec:

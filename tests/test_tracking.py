@@ -288,6 +288,35 @@ def test_a_motor_too_weak_to_hold_the_link_is_named_as_the_reason():
         size_moves(param_vector(ps, "no_vibration"), (-90 * DEG, 90 * DEG), 7.3, 0.6, cases=[(fr, 0.0)])
 
 
+def test_the_default_feedback_budget_is_raised_where_a_heavy_payload_needs_it():
+    """The paper's robot carrying up to 0.5 kg: no certificate at 6 V (a quarter of 24 V); the default
+    budget tries the larger shares and records why; a budget given in the spec is used as it is."""
+    from fjr_opt.design import FEEDBACK_RAISED, FEEDBACK_SHARES_MORE
+    from fjr_opt.errors import InfeasibleError
+    from fjr_opt.gainfile import gains_to_dict
+
+    heavy = _paper_variant(lambda d: d["link"]["payload"].update(value=0.25, max=0.5))
+    td = synthesize_tracking(heavy, DesignSpec(law="tracking", payload_bands=2))
+    mu = td.law.feedback_budget
+    assert mu in [pytest.approx(f * 24.0) for f in FEEDBACK_SHARES_MORE]
+    assert td.spec.feedback_budget == pytest.approx(mu) and all(b.decay_rate > 0 for b in td.bands)
+    (note,) = td.law_notes
+    assert note.startswith(f"{FEEDBACK_RAISED} from 6 V (the default, 0.25 of 24 V) to {mu:.3g} V")
+    doc = gains_to_dict(td)
+    assert all(b["notes"][0] == note for b in doc["bands"])
+    check_document(doc)  # the raised design's certificate holds
+    # every budget below the one used was tried and failed: the same spec at the last of them is refused
+    below = [f * 24.0 for f in (0.25,) + FEEDBACK_SHARES_MORE if f * 24.0 < mu - 1e-9]
+    assert note.split("no certificate at ")[1].startswith(", ".join(f"{m:.3g}" for m in below) + " V")
+    with pytest.raises(InfeasibleError, match="no tracking certificate exists"):
+        synthesize_tracking(heavy, DesignSpec(law="tracking", payload_bands=2, feedback_budget=below[-1]))
+    # one band over the whole 0-0.5 kg has a certificate at no budget tried: the refusal lists them
+    with pytest.raises(InfeasibleError, match=r"no feedback budget up to 12 V \(0.5 of 24 V\) gives a certificate "
+                                              r"\(tried 6, 8, 10, 12 V\)") as e:
+        synthesize_tracking(heavy, DesignSpec(law="tracking", payload_bands=1))
+    assert e.value.distance["feedback_budgets_tried"] == pytest.approx([6.0, 8.0, 10.0, 12.0])
+
+
 # ---------------------------------------------------------------------------
 # robust over the motor's tolerances (spec.robust)
 # ---------------------------------------------------------------------------

@@ -75,7 +75,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..certificate import check_certificate
-from ..design import FEEDBACK_SHARE, FRICTION_SETS, VELOCITY_FILTER, DesignSpec, GainSet, TrackingDesign, TrackingLaw
+from ..design import (FEEDBACK_RAISED, FEEDBACK_SHARE, FEEDBACK_SHARES_MORE, FRICTION_SETS, VELOCITY_FILTER,
+                      DesignSpec, GainSet, TrackingDesign, TrackingLaw)
 from ..errors import CertificateError, DesignSpecError, InfeasibleError, ModelError, SolverFailure
 from ..fuzzy import Premise, Region, gravity_quotient, sector_bounds, spring_quotient
 from ..params import Params
@@ -565,10 +566,63 @@ def synthesize_tracking(params: Params, spec: DesignSpec, *, progress=None) -> T
     CertificateError
         The solver's answer failed the independent re-check.
     DesignSpecError, ModelError
+
+    Notes
+    -----
+    With the default feedback budget (``spec.feedback_budget`` None) a
+    band without a certificate at :data:`fjr_opt.design.FEEDBACK_SHARE` of
+    the voltage limit, or a static mismatch of the tolerances larger than
+    that budget, makes the design try the larger shares of
+    :data:`fjr_opt.design.FEEDBACK_SHARES_MORE` in turn; the first one
+    with a certificate is used, and every band's notes record it. A budget
+    given in the spec is used as it is.
     """
-    t0 = time.perf_counter()
     if spec.law != "tracking":
         raise DesignSpecError("synthesize_tracking needs a spec with law='tracking'")
+    if spec.feedback_budget is not None:
+        return _synthesize_tracking(params, spec, progress)
+    v_lim = float(spec.v_max if spec.v_max is not None else params.motor.voltage_limit.nominal)
+    missed = []
+    for share in (FEEDBACK_SHARE,) + FEEDBACK_SHARES_MORE:
+        mu = share * v_lim
+        try:
+            td = _synthesize_tracking(params, spec if share == FEEDBACK_SHARE else replace(spec, feedback_budget=mu),
+                                      progress)
+        except InfeasibleError as exc:
+            if not _more_feedback_helps(exc):
+                raise
+            missed.append((mu, exc))
+            continue
+        if not missed:
+            return td
+        note = (f"{FEEDBACK_RAISED} from {missed[0][0]:.3g} V (the default, {FEEDBACK_SHARE:g} of {v_lim:g} V) to "
+                f"{mu:.3g} V: no certificate at {', '.join(f'{m:.3g}' for m, _ in missed)} V (at {missed[-1][0]:.3g} V "
+                f"{_why(missed[-1][1])})")
+        bands = tuple(replace(g, vertices=replace(g.vertices, notes=(note,) + tuple(g.vertices.notes)))
+                      for g in td.bands)
+        return replace(td, bands=bands)
+    mu, last = missed[-1]
+    raise InfeasibleError(f"no feedback budget up to {mu:.3g} V ({FEEDBACK_SHARES_MORE[-1]:g} of {v_lim:g} V) "
+                          f"gives a certificate (tried {', '.join(f'{m:.3g}' for m, _ in missed)} V); at {mu:.3g} V: "
+                          f"{last}", dict(last.distance or {}, feedback_budgets_tried=[m for m, _ in missed]))
+
+
+def _more_feedback_helps(exc: InfeasibleError) -> bool:
+    """A band without a certificate, or a static mismatch beyond the budget: a larger feedback share may help."""
+    d = exc.distance or {}
+    return "band" in d or "feedback_budget_min" in d
+
+
+def _why(exc: InfeasibleError) -> str:
+    d = exc.distance or {}
+    if "band" in d:
+        return f"the payload band [{d['band'][0]:g}, {d['band'][1]:g}] kg has none"
+    return f"the tolerances' static mismatch needs {d['feedback_budget_min']:.3g} V"
+
+
+def _synthesize_tracking(params: Params, spec: DesignSpec, progress) -> TrackingDesign:
+    """:func:`synthesize_tracking` at the spec's own feedback budget."""
+    t0 = time.perf_counter()
     timing: dict = {}
     sh = _shared(params, spec, timing)
     all_bands = payload_bands(sh.law.payload_range, spec.payload_bands)
