@@ -342,8 +342,10 @@ def size_moves(p: np.ndarray, setpoints: tuple[float, float], v_budget: float, i
     Raises
     ------
     ModelError
-        If even the slowest move of the search exceeds the budget (the rest
-        load alone uses it up), or the check cannot be satisfied.
+        If even the slowest move of the search exceeds the budget (the
+        message says whether the load at rest uses it up, the spring cannot
+        pass the link's torque, or the motor cannot give its own), or the
+        check cannot be satisfied.
 
     Notes
     -----
@@ -352,7 +354,9 @@ def size_moves(p: np.ndarray, setpoints: tuple[float, float], v_budget: float, i
     interpolation between nodes starts from an upper envelope. At the first
     step node every rise time of a geometric grid on [0.1, 4] s gets a
     bisection on ``T_c`` (geometric, 10 steps); at each further node the
-    grid is 5 rise times around the previous node's best. Every (case, start
+    grid is 5 rise times around the previous node's best. The bisection's
+    upper end is a 10 s cruise, lengthened 4 times at a time (up to
+    :data:`CRUISE_MAX`) at the nodes where no rise time fits with it. Every (case, start
     node, rise time) is evaluated in one vectorised pass per bisection step.
     The final check evaluates every move in the range from the start nodes
     and the half-way start angles, with the step nodes and half-way steps,
