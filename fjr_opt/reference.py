@@ -68,6 +68,9 @@ SMOOTHSTEP: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 126.0, -420.0, 540.0, 
 #: at 10 s and lengthens the cruise 4 times at a time only where no rise time fits the budget (a weak
 #: drive or a heavy link: the paper's robot on a 12 V drive needs about 14 s for 169 deg at 0.2 kg).
 CRUISE_MAX = 640.0
+#: A move's feed-forward exists only where the inverse's spring deflection gives the link's torque
+#: to this relative tolerance (N m per N m, plus 1e-6 N m): :func:`move_peaks` counts it over budget.
+SPRING_MISS_TOL = 1e-6
 
 
 def _deriv(c: np.ndarray) -> np.ndarray:
@@ -277,7 +280,10 @@ def move_peaks(p: np.ndarray, starts, deltas, T_a, T_c, frictions, payloads, n_t
         f = inverse(ref, p, fr, model="full", payload=pl)
         V = np.abs(f["V"]).max(axis=1)
         i = np.abs(f["i_a"]).max(axis=1)
-    bad = ~(np.isfinite(V) & np.isfinite(i))
+        # the inverse's Newton steps on the spring end somewhere even where no deflection gives the
+        # link's torque (a softening spring past its peak): such a move has no feed-forward either
+        unmet = ~(_spring_miss(f, p) <= SPRING_MISS_TOL * (1.0 + np.abs(f["tau_link"]))).all(axis=1)
+    bad = ~(np.isfinite(V) & np.isfinite(i)) | unmet
     V[bad] = np.inf
     i[bad] = np.inf
     if phi:
@@ -285,9 +291,17 @@ def move_peaks(p: np.ndarray, starts, deltas, T_a, T_c, frictions, payloads, n_t
     return V.reshape(shape), i.reshape(shape)
 
 
+def _spring_miss(f: Mapping, p) -> np.ndarray:
+    """``|U_c(phi) - tau_link|`` of an inverse's result: how far its spring deflection is from the torque needed."""
+    from .plant import param_dict, spring_torque
+
+    P = param_dict(p)
+    return np.abs(spring_torque(f["phi"], P["a1"], P["a3"], P["a5"]) - f["tau_link"])
+
+
 def _no_torque(p, starts, delta, T_a, T_c, friction, payload, n_time) -> str:
     """Why the feed-forward of the slowest moves is not finite: the spring or the motor cannot give the torque."""
-    from .plant import param_dict, spring_torque
+    from .plant import param_dict
 
     s = np.linspace(0.0, 1.0, n_time)
     st = np.asarray(starts, dtype=float).reshape(-1, 1)
@@ -295,9 +309,9 @@ def _no_torque(p, starts, delta, T_a, T_c, friction, payload, n_time) -> str:
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         f = inverse(ref, p, friction, model="full", payload=payload)
         P = param_dict(p)
-        miss = np.abs(spring_torque(f["phi"], P["a1"], P["a3"], P["a5"]) - f["tau_link"])
+        miss = _spring_miss(f, p)
     held = np.nan_to_num(np.abs(f["tau_link"]), nan=0.0).max()
-    if not np.all(miss <= 1e-6 * (1.0 + np.abs(f["tau_link"]))):
+    if not np.all(miss <= SPRING_MISS_TOL * (1.0 + np.abs(f["tau_link"]))):
         return (f"the spring cannot pass the {held:.3g} N m the link needs at this payload (no spring "
                 "deflection gives it); narrow the setpoint range or the payload range")
     need = np.nan_to_num(np.abs(f["tau_motor"]), nan=np.inf).max()
@@ -408,6 +422,9 @@ def size_moves(p: np.ndarray, setpoints: tuple[float, float], v_budget: float, i
             c_hi = np.where(stuck[..., None], np.minimum(4.0 * c_hi, CRUISE_MAX), c_hi)
             ok_hi = feasible(d, cand, c_hi)
             stuck = ~ok_hi.any(axis=2)
+        # a lengthened cruise at the previous node can put its quarter above this node's 10 s: never
+        # bisect above the upper end (the result would be slower than a cruise that fits)
+        c_lo = np.minimum(c_lo, c_hi)
         for _ in range(steps):
             mid = np.sqrt(c_lo * c_hi)
             ok = feasible(d, cand, mid)

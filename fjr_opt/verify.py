@@ -452,6 +452,8 @@ class VerifySpec:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v < 0:
                 raise SimulationError(f"{name}: expected a non-negative number, got {v!r}")
+            if name == "sse_floor_counts" and math.isinf(v):
+                raise SimulationError(f"{name}: expected a finite number of encoder counts, got {v!r}")
         if self.duration is not None and not (isinstance(self.duration, (int, float))
                                               and math.isfinite(self.duration) and self.duration > 0):
             raise SimulationError(f"duration: must be a positive number of seconds, got {self.duration!r}")
@@ -1572,7 +1574,7 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
                                 mv[0] if tracking else None)
                  for g, e, (mv, _) in zip(groups, env_all, runs_of))
     undeclared = _undeclared_runs(p, gains, spec, tmins, crit) if tracking and spec.undeclared else ()
-    encoder = _encoder_diagnosis(p, gains, runs, runs_of, crit) if tracking else None
+    encoder = _encoder_diagnosis(p, gains, runs, zip(runs_of, groups), crit) if tracking else None
     return VerificationReport(
         spec=spec, criteria=crit, certificate=cert, runs=tuple(runs), samples=tuple(samples),
         envelopes=envs, model={"name": p.name, "source": p.source, "sha256": p.sha256},
@@ -1625,7 +1627,7 @@ def _least_decay_rate(gains: Mapping) -> float:
     return min(float(b["certificate"]["decay_rate"]) for b in gains["bands"])
 
 
-def _encoder_diagnosis(p: Params, gains: Mapping, runs, runs_of, crit: Mapping) -> dict | None:
+def _encoder_diagnosis(p: Params, gains: Mapping, runs, moves_groups, crit: Mapping) -> dict | None:
     """Why a nominal run left ``E``: the worst such run again with ideal encoders (not part of the verdict).
 
     ``E`` is certified for the loop on the true state; the lab's loop reads
@@ -1634,19 +1636,27 @@ def _encoder_diagnosis(p: Params, gains: Mapping, runs, runs_of, crit: Mapping) 
     ``E``'s extent on the speeds. When the same run with ideal encoders stays
     inside ``E`` the quantisation drove it out, and the remedy is the
     encoder or the velocity filter (``[controller] velocity_filter_cutoff``),
-    not the design. None when no nominal run leaves ``E`` or the encoder is
-    ideal already.
+    not the design. A diverged nominal run counts as one that left ``E``.
+    The rerun is the group's own scenario (its substep count) with the
+    encoders made ideal. None when no nominal run leaves ``E`` or the
+    encoder is ideal already.
     """
-    from .simulate import simulate
+    from .simulate import simulate_batch
 
     counts = float(gains["estimator"]["encoder_counts"])
-    out = [r for r in runs if r.sample == 0 and any("max e'Pe" in f for f in r.failures)]
+    out = [r for r in runs if r.sample == 0
+           and (r.metrics.diverged or any("max e'Pe" in f for f in r.failures))]
     if not out or not (counts > 0 and math.isfinite(counts)):
         return None
-    worst = max(out, key=lambda r: r.metrics.max_level)
-    sc = next(sc for (a, sp), sc in runs_of if a == worst.start and sp == worst.setpoint
-              and bool(sc.dither) == worst.dither)
-    ideal = simulate(p, gains, replace(sc, encoder_counts=math.inf)).metrics
+    worst = max(out, key=lambda r: math.inf if r.metrics.diverged else r.metrics.max_level)
+    g = next(g for ((a, sp), _), g in moves_groups
+             if a == worst.start and sp == worst.setpoint and bool(g.scenario.dither) == worst.dither)
+    try:
+        ideal = simulate_batch(p, gains, [replace(g.scenario, encoder_counts=math.inf)], [dict(g.overrides[0])],
+                               threads=1)[0].metrics
+    except FjrError as exc:  # a diagnosis: its own failure must not cost the report
+        return {"runs_outside": len(out), "start_deg": math.degrees(worst.start),
+                "setpoint_deg": math.degrees(worst.setpoint), "dither": worst.dither, "error": str(exc)}
     q = 2.0 * math.pi / counts
     fc = float(gains["estimator"]["velocity_filter_cutoff"])
     Ts = float(gains["sample_time"])
@@ -1654,16 +1664,20 @@ def _encoder_diagnosis(p: Params, gains: Mapping, runs, runs_of, crit: Mapping) 
     speed_step = q / Ts * (1.0 - math.exp(-2.0 * math.pi * fc * Ts))
     return {"runs_outside": len(out), "start_deg": math.degrees(worst.start),
             "setpoint_deg": math.degrees(worst.setpoint), "dither": worst.dither,
-            "max_level": worst.metrics.max_level, "max_level_ideal": ideal.max_level,
-            "quantisation": bool(ideal.max_level <= crit["max_level"]), "encoder_counts": counts,
+            "diverged": bool(worst.metrics.diverged), "max_level": worst.metrics.max_level,
+            "max_level_ideal": ideal.max_level, "diverged_ideal": bool(ideal.diverged),
+            "quantisation": bool(not ideal.diverged and ideal.max_level <= crit["max_level"]), "encoder_counts": counts,
             "count_deg": math.degrees(q), "velocity_filter_cutoff": fc, "speed_step_per_count": speed_step}
 
 
 def _encoder_text(d: Mapping) -> str:
     head = (f"encoder (diagnosis, not part of the verdict): {d['runs_outside']} nominal run"
             f"{'s' if d['runs_outside'] != 1 else ''} left E; the worst, {d['start_deg']:.4g} -> "
-            f"{d['setpoint_deg']:.4g} deg, dither {'on' if d['dither'] else 'off'}, reaches e'Pe "
-            f"{d['max_level']:.3g}, and {d['max_level_ideal']:.3g} with ideal encoders")
+            f"{d['setpoint_deg']:.4g} deg, dither {'on' if d['dither'] else 'off'}, ")
+    if "error" in d:
+        return head + f"could not be rerun with ideal encoders: {d['error']}"
+    head += (("diverges" if d["diverged"] else f"reaches e'Pe {d['max_level']:.3g}") + ", and "
+             + ("diverges" if d["diverged_ideal"] else f"{d['max_level_ideal']:.3g}") + " with ideal encoders")
     if d["quantisation"]:
         return (head + f": the encoder's quantisation drives it out (one count of a {d['encoder_counts']:g}-count "
                 f"encoder is {d['count_deg']:.3g} deg and steps the speed estimate by "

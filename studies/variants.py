@@ -76,7 +76,7 @@ VARIANTS = (
 QUICK = ("drive_12V", "encoder_1024")
 
 _LINE = re.compile(r"^(?P<key>[A-Za-z0-9_]+)\s*=\s*\{(?P<body>[^}]*)\}(?P<rest>.*)$")
-_FIELD = re.compile(r'\s*([A-Za-z_]+)\s*=\s*("(?:[^"\\]|\\.)*"|[^,]+?)\s*(?:,|$)')
+_FIELD = re.compile(r'\s*([A-Za-z0-9_]+)\s*=\s*("(?:[^"\\]|\\.)*"|[^,"]+?)\s*(?:,|$)')
 
 
 def _literal(v) -> str:
@@ -90,30 +90,48 @@ def _literal(v) -> str:
 def edit_model(text: str, changes) -> str:
     """The model text with each ``(section, key)``'s inline-table fields changed (None drops a field).
 
-    Comments and every other line are kept; the result is parsed back and
-    every change checked, so a key that is not where it was expected is an
-    error, not a silent no-op.
+    Comments and every other line are kept. The result is parsed back and
+    compared with the base document plus the changes, so a key that is not
+    where it was expected, or a field the simple inline-table reader would
+    lose, is an error (:class:`ValueError`), not a silent change.
     """
     lines = text.splitlines(keepends=True)
+    heads = [i for i, ln in enumerate(lines) if ln.lstrip().startswith("[")]
     for (section, key), fields in changes.items():
-        head = next(i for i, ln in enumerate(lines) if ln.strip() == f"[{section}]")
-        i = next(k for k in range(head + 1, len(lines))
-                 if (m := _LINE.match(lines[k])) and m["key"] == key)
-        m = _LINE.match(lines[i])
-        have = dict((n, v) for n, v in _FIELD.findall(m["body"]))
+        head = next((i for i in heads if lines[i].split("#")[0].strip() == f"[{section}]"), None)
+        if head is None:
+            raise ValueError(f"edit_model: no section [{section}]")
+        end = min([i for i in heads if i > head], default=len(lines))
+        at = [k for k in range(head + 1, end) if (m := _LINE.match(lines[k])) and m["key"] == key]
+        if not at:
+            raise ValueError(f"edit_model: no inline table {key} = {{ ... }} in [{section}]")
+        m = _LINE.match(lines[at[0]])
+        have = dict(_FIELD.findall(m["body"]))
         for n, v in fields.items():
             if v is None:
                 have.pop(n, None)
             else:
                 have[n] = _literal(v)
-        lines[i] = f"{key} = {{ " + ", ".join(f"{n} = {v}" for n, v in have.items()) + f" }}{m['rest']}\n"
+        lines[at[0]] = f"{key} = {{ " + ", ".join(f"{n} = {v}" for n, v in have.items()) + f" }}{m['rest']}\n"
     out = "".join(lines)
-    doc = tomllib.loads(out)
+    want = tomllib.loads(text)
     for (section, key), fields in changes.items():
         for n, v in fields.items():
-            got = doc[section][key].get(n)
-            assert (got is None) if v is None else (got == v), (section, key, n, got, v)
+            if v is None:
+                want[section][key].pop(n, None)
+            else:
+                want[section][key][n] = v
+    if tomllib.loads(out) != want:
+        raise ValueError(f"edit_model: the edited file is not the base with the changes {changes}")
     return out
+
+
+def _criterion(failure: str) -> str:
+    """The criterion a failure text names (verify's words: settling, not settled, overshoot, |sse|, ...)."""
+    for head in ("max e'Pe", "not settled", "diverged"):
+        if failure.startswith(head):
+            return head
+    return failure.split()[0]
 
 
 def _one(name, base, change, changes, dirs, samples) -> dict:
@@ -145,12 +163,14 @@ def _one(name, base, change, changes, dirs, samples) -> dict:
     notes = list(td.law_notes)
     if rep.encoder is not None:
         e = rep.encoder
-        notes.append(f"{e['runs_outside']} nominal runs leave E; with ideal encoders the worst stays at e'Pe "
-                     f"{e['max_level_ideal']:.2g} ({'quantisation' if e['quantisation'] else 'not quantisation'})")
+        n = e["runs_outside"]
+        notes.append(f"{n} nominal run{'s' if n != 1 else ''} leave{'' if n != 1 else 's'} E; "
+                     + (f"the rerun with ideal encoders failed: {e['error']}" if "error" in e else
+                        f"with ideal encoders the worst reaches e'Pe {e['max_level_ideal']:.2g} "
+                        f"({'quantisation' if e['quantisation'] else 'not quantisation'})"))
     fails = [f for r in rep.runs if not r.passed for f in r.failures]
     if fails:
-        crit = sorted({f.split()[0] if not f.startswith("max") else "max e'Pe" for f in fails})
-        notes.append("fails on: " + ", ".join(crit))
+        notes.append("fails on: " + ", ".join(sorted({_criterion(f) for f in fails})))
     return row | {"runs": s["runs"], "passed": s["runs"] - s["failures"],
                   "nominal passed": f"{sum(r.passed for r in nominal)}/{len(nominal)}",
                   "worst settling / T_min": s["worst_settling_ratio"], "worst overshoot [%]": s["worst_overshoot"],

@@ -256,7 +256,7 @@ def test_a_weak_drive_gets_longer_moves_not_a_refusal(monkeypatch):
 
 
 def test_a_spring_that_cannot_hold_the_payload_is_named_as_the_reason():
-    """A soft softening spring (a1 = 1 N m/rad, a3 < 0) cannot carry 0.2 kg near +-125 deg at any speed."""
+    """A soft softening spring (a1 = 1 N m/rad, a3 < 0) cannot carry 0.2 kg between about 45 and 135 deg."""
     from fjr_opt.errors import ModelError
     from fjr_opt.reference import size_moves
 
@@ -266,7 +266,7 @@ def test_a_spring_that_cannot_hold_the_payload_is_named_as_the_reason():
 
     ps = _paper_variant(soft)
     fr = tuple(float(getattr(ps.friction["no_vibration"], k).nominal) for k in ("beta", "A", "B", "C"))
-    with pytest.raises(ModelError, match=r"the spring cannot pass the 1\.3[0-9] N m the link needs at this payload"):
+    with pytest.raises(ModelError, match=r"the spring cannot pass the 1\.[0-9]+ N m the link needs at this payload"):
         size_moves(param_vector(ps, "no_vibration"), (-150 * DEG, 150 * DEG), 17.5, 3.1, cases=[(fr, 0.2)])
     # at 90 deg and no payload it holds: the same spring sizes a table
     (t,) = size_moves(param_vector(ps, "no_vibration"), (-90 * DEG, 90 * DEG), 17.5, 3.1, cases=[(fr, 0.0)])
@@ -315,6 +315,47 @@ def test_the_default_feedback_budget_is_raised_where_a_heavy_payload_needs_it():
                                               r"\(tried 6, 8, 10, 12 V\)") as e:
         synthesize_tracking(heavy, DesignSpec(law="tracking", payload_bands=1))
     assert e.value.distance["feedback_budgets_tried"] == pytest.approx([6.0, 8.0, 10.0, 12.0])
+
+
+def test_the_default_budget_stops_at_a_failure_a_larger_budget_cannot_fix(params, monkeypatch):
+    """A larger feedback budget leaves the feed-forward less; when that fails another way the refusal says both,
+    and budgets below what the tolerances' static mismatch needs are not tried."""
+    import fjr_opt.synthesis.tracking as T
+    from fjr_opt.errors import InfeasibleError, ModelError
+
+    tried = []
+
+    def fake(script):
+        def run(p, spec, progress):
+            mu = 6.0 if spec.feedback_budget is None else spec.feedback_budget
+            tried.append(mu)
+            raise script[mu]
+        return run
+
+    band = InfeasibleError("no tracking certificate exists for the payload band [0, 0.05] kg", {"band": [0.0, 0.05]})
+    monkeypatch.setattr(T, "_synthesize_tracking", fake({6.0: band, 8.0: ModelError("no move of 150 deg fits")}))
+    with pytest.raises(InfeasibleError, match=r"no tracking certificate at the default feedback budget of 6 V "
+                                              r"\(the payload band \[0, 0.05\] kg has none\), and at 8 V: no move") as e:
+        T.synthesize_tracking(params, DesignSpec(law="tracking"))
+    assert tried == [6.0, 8.0] and e.value.distance["feedback_budgets_tried"] == [6.0, 8.0]
+    # a static mismatch of 11 V: 8 and 10 V cannot work and are skipped
+    tried.clear()
+    mismatch = InfeasibleError("the static mismatch of the tolerances needs up to 11 V", {"feedback_budget_min": 11.0})
+    monkeypatch.setattr(T, "_synthesize_tracking", fake({6.0: mismatch, 12.0: mismatch}))
+    with pytest.raises(InfeasibleError, match=r"no feedback budget up to 12 V .*tried 6, 12 V\)"):
+        T.synthesize_tracking(params, DesignSpec(law="tracking"))
+    assert tried == [6.0, 12.0]
+    tried.clear()
+    monkeypatch.setattr(T, "_synthesize_tracking", fake({6.0: InfeasibleError("x", {"feedback_budget_min": 13.0})}))
+    with pytest.raises(InfeasibleError, match=r"tried 6 V; the budgets above 6 V up to 12 V are below the 13 V"):
+        T.synthesize_tracking(params, DesignSpec(law="tracking"))
+    assert tried == [6.0]
+    # a budget given in the spec is tried alone
+    tried.clear()
+    monkeypatch.setattr(T, "_synthesize_tracking", fake({7.0: band}))
+    with pytest.raises(InfeasibleError, match="payload band"):
+        T.synthesize_tracking(params, DesignSpec(law="tracking", feedback_budget=7.0))
+    assert tried == [7.0]
 
 
 # ---------------------------------------------------------------------------

@@ -300,8 +300,9 @@ def test_the_steady_state_error_bound_is_never_below_one_count_of_the_files_enco
     assert f"|sse| <= 0.1 deg (or 0.3 encoder counts, {math.degrees(0.3 * q):.3g} deg, whichever is larger)" \
         in rep.table()
     assert "whichever is larger) with the vibration" not in verify(gdoc, _run_args(**kw)).table()
-    with pytest.raises(SimulationError, match="sse_floor_counts"):
-        VerifySpec(samples=0, sse_floor_counts=-1.0)
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(SimulationError, match="sse_floor_counts"):
+            VerifySpec(samples=0, sse_floor_counts=bad)
 
 
 def test_a_nominal_run_driven_out_of_E_by_a_coarse_encoder_is_diagnosed_as_such(gdoc, tmp_path):
@@ -310,19 +311,26 @@ def test_a_nominal_run_driven_out_of_E_by_a_coarse_encoder_is_diagnosed_as_such(
 
     coarse = copy.deepcopy(gdoc)
     coarse["estimator"]["encoder_counts"] = 1024.0
-    kw = dict(moves=((D(45), 0.0),), samples=0, dither=(True,))
+    kw = dict(moves=((0.0, D(45)), (D(45), 0.0)), samples=0, dither=(True,))
     rep = verify(coarse, _run_args(**kw))
     d = rep.encoder
-    assert rep.runs[0].metrics.max_level > 1 and any("max e'Pe" in f for f in rep.runs[0].failures)
-    assert d["quantisation"] and d["max_level"] == rep.runs[0].metrics.max_level and d["max_level_ideal"] <= 1
+    out, back = rep.runs
+    assert 1 < out.metrics.max_level < back.metrics.max_level  # both leave E; the diagnosis takes the worse
+    assert all(any("max e'Pe" in f for f in r.failures) for r in rep.runs)
+    assert (d["start_deg"], d["setpoint_deg"], d["runs_outside"]) == (pytest.approx(45.0), 0.0, 2)
+    assert d["quantisation"] and d["max_level"] == back.metrics.max_level and d["max_level_ideal"] <= 1
     q, Ts, fc = 2 * math.pi / 1024, gdoc["sample_time"], gdoc["estimator"]["velocity_filter_cutoff"]
     assert d["speed_step_per_count"] == pytest.approx(q / Ts * (1 - math.exp(-2 * math.pi * fc * Ts)))
     line = [ln for ln in rep.table().splitlines() if ln.startswith("encoder (diagnosis")]
     assert len(line) == 1 and "the encoder's quantisation drives it out" in line[0]
-    assert rep.to_dict()["encoder_diagnosis"]["runs_outside"] == 1
+    assert rep.to_dict()["encoder_diagnosis"]["runs_outside"] == 2
     assert not rep.passed  # a diagnosis, not a pardon
-    # ideal encoders: nothing to diagnose; a run that leaves E without the encoder's help is not blamed on it
+    # the 4096-count encoder keeps the runs in E: nothing to diagnose; with ideal encoders neither
     assert verify(gdoc, _run_args(**kw)).encoder is None
+    ideal = copy.deepcopy(gdoc)
+    ideal["estimator"]["encoder_counts"] = 0.0
+    assert verify(ideal, _run_args(max_level=1e-4, **kw)).encoder is None
+    # a run that leaves E without the encoder's help is not blamed on it
     strict = verify(gdoc, _run_args(max_level=1e-4, **kw))
     assert strict.encoder is not None and not strict.encoder["quantisation"]
     assert "it leaves E with ideal encoders too" in strict.table()

@@ -7,7 +7,8 @@ follow it (:mod:`fjr_opt.flatness`, at the declared payload, with the
 friction set of its vibration switch), and feeds back the tracking error
 through PDC gains scheduled on quotients taken around the moving reference.
 The drive's voltage is split: the feedback is clipped to ``mu``
-(``DesignSpec.feedback_budget``, by default a quarter of ``V_lim``), the
+(``DesignSpec.feedback_budget``, by default a quarter of ``V_lim``, or a
+larger share where a quarter has no certificate: :func:`synthesize_tracking`), the
 feed-forward is sized to ``V_lim - mu`` and to the current
 ``kappa (i_lim - min(mu / R, mu i_lim / V_lim))``, ``kappa`` the weakest
 torque constant planned for over the nominal one (:func:`torque_margin`: a
@@ -77,7 +78,7 @@ import numpy as np
 from ..certificate import check_certificate
 from ..design import (FEEDBACK_RAISED, FEEDBACK_SHARE, FEEDBACK_SHARES_MORE, FRICTION_SETS, VELOCITY_FILTER,
                       DesignSpec, GainSet, TrackingDesign, TrackingLaw)
-from ..errors import CertificateError, DesignSpecError, InfeasibleError, ModelError, SolverFailure
+from ..errors import CertificateError, DesignSpecError, FjrError, InfeasibleError, ModelError, SolverFailure
 from ..fuzzy import Premise, Region, gravity_quotient, sector_bounds, spring_quotient
 from ..params import Params
 from ..plant import PARAM_NAMES, param_dict, param_vector
@@ -582,17 +583,28 @@ def synthesize_tracking(params: Params, spec: DesignSpec, *, progress=None) -> T
     if spec.feedback_budget is not None:
         return _synthesize_tracking(params, spec, progress)
     v_lim = float(spec.v_max if spec.v_max is not None else params.motor.voltage_limit.nominal)
-    missed = []
+    missed: list = []
     for share in (FEEDBACK_SHARE,) + FEEDBACK_SHARES_MORE:
         mu = share * v_lim
+        need = max((float(e.distance.get("feedback_budget_min", 0.0)) for _, e in missed), default=0.0)
+        if mu <= need:  # the tolerances' static mismatch alone needs more than this budget
+            continue
         try:
             td = _synthesize_tracking(params, spec if share == FEEDBACK_SHARE else replace(spec, feedback_budget=mu),
                                       progress)
-        except InfeasibleError as exc:
-            if not _more_feedback_helps(exc):
+        except FjrError as exc:
+            if isinstance(exc, InfeasibleError) and _more_feedback_helps(exc):
+                missed.append((mu, exc))
+                continue
+            if not missed:
                 raise
-            missed.append((mu, exc))
-            continue
+            # a larger feedback budget leaves the feed-forward less, and that failed another way: say both
+            first_mu, first = missed[0]
+            raise InfeasibleError(
+                f"no tracking certificate at the default feedback budget of {first_mu:.3g} V ({_why(first)}"
+                + (f"; nor at {', '.join(f'{m:.3g}' for m, _ in missed[1:])} V" if len(missed) > 1 else "")
+                + f"), and at {mu:.3g} V: {exc}",
+                dict(first.distance, feedback_budgets_tried=[m for m, _ in missed] + [mu])) from None
         if not missed:
             return td
         note = (f"{FEEDBACK_RAISED} from {missed[0][0]:.3g} V (the default, {FEEDBACK_SHARE:g} of {v_lim:g} V) to "
@@ -602,9 +614,14 @@ def synthesize_tracking(params: Params, spec: DesignSpec, *, progress=None) -> T
                       for g in td.bands)
         return replace(td, bands=bands)
     mu, last = missed[-1]
-    raise InfeasibleError(f"no feedback budget up to {mu:.3g} V ({FEEDBACK_SHARES_MORE[-1]:g} of {v_lim:g} V) "
-                          f"gives a certificate (tried {', '.join(f'{m:.3g}' for m, _ in missed)} V); at {mu:.3g} V: "
-                          f"{last}", dict(last.distance or {}, feedback_budgets_tried=[m for m, _ in missed]))
+    top = FEEDBACK_SHARES_MORE[-1] * v_lim
+    need = max(float(e.distance.get("feedback_budget_min", 0.0)) for _, e in missed)
+    skipped = (f"; the budgets above {mu:.3g} V up to {top:.3g} V are below the {need:.3g} V the tolerances' static "
+               "mismatch needs" if mu < top - 1e-9 else "")
+    raise InfeasibleError(f"no feedback budget up to {top:.3g} V ({FEEDBACK_SHARES_MORE[-1]:g} of {v_lim:g} V) "
+                          f"gives a certificate (tried {', '.join(f'{m:.3g}' for m, _ in missed)} V{skipped}); "
+                          f"at {mu:.3g} V: {last}",
+                          dict(last.distance or {}, feedback_budgets_tried=[m for m, _ in missed]))
 
 
 def _more_feedback_helps(exc: InfeasibleError) -> bool:
