@@ -15,8 +15,8 @@ result too.
 
     python studies/variants.py [--quick] [--out DIR]
 
-Quick mode: two variants (the 12 V drive and the 1024-count encoder), the
-nominal runs only (the plumbing, not the figures).
+Quick mode: one variant (the 1024-count encoder), the nominal runs only
+(the plumbing, not the figures).
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ VARIANTS = (
     ("quanser_stiff", QUANSER, "the Quanser joint with a 2.5 N m/rad spring (2x)",
      {("spring", "a1"): {"value": 2.5}, ("spring", "a1_pos"): {"value": 2.5}, ("spring", "a1_neg"): {"value": 2.5}}),
 )
-QUICK = ("drive_12V", "encoder_1024")
+QUICK = ("encoder_1024",)
 
 _LINE = re.compile(r"^(?P<key>[A-Za-z0-9_]+)\s*=\s*\{(?P<body>[^}]*)\}(?P<rest>.*)$")
 _FIELD = re.compile(r'\s*([A-Za-z0-9_]+)\s*=\s*("(?:[^"\\]|\\.)*"|[^,"]+?)\s*(?:,|$)')

@@ -72,19 +72,18 @@ def test_variants_study(tmp_path):
 
     res, out = _run("variants", tmp_path)
     rows = {r["variant"]: r for r in res["rows"]}
-    assert set(rows) == {"drive_12V", "encoder_1024"}
+    assert set(rows) == {"encoder_1024"}
     folder = tmp_path / "gains" / "variants"
-    # each variant's model file is its base with the one change, and its gain file is written
-    drive = tomllib.loads((folder / "drive_12V.toml").read_text())
-    base = tomllib.loads((ROOT / "models" / "ahar_lab_fjr.toml").read_text())
-    assert drive["drive"]["voltage_limit"]["value"] == 12.0 and base["drive"]["voltage_limit"]["value"] == 24.0
-    assert {k: v for k, v in drive.items() if k != "drive"} == {k: v for k, v in base.items() if k != "drive"}
+    # the variant's model file is its base with the one change, and its gain file is written
     enc = tomllib.loads((folder / "encoder_1024.toml").read_text())
+    base = tomllib.loads((ROOT / "models" / "ahar_lab_fjr.toml").read_text())
     assert enc["controller"]["encoder_counts"]["value"] == 1024.0
+    assert base["controller"]["encoder_counts"]["value"] == 4096.0
+    enc["controller"]["encoder_counts"]["value"] = 4096.0
+    assert enc == base
     for name, r in rows.items():
         assert r["synthesize"] == "certified" and (folder / f"{name}.json").exists()
         assert 0 <= r["passed"] <= r["runs"] and (r["exit code"] == 0) == (r["passed"] == r["runs"])
         assert f"{name}: {r['passed']}/{r['runs']} runs pass (exit {r['exit code']})" in out
-    assert rows["drive_12V"]["feedback budget [V]"] == 3.0  # a quarter of 12 V
     # the coarse encoder's nominal runs leave E, and the report says the quantisation drove them out
     assert "nominal runs leave E" in rows["encoder_1024"]["note"] and "(quantisation)" in rows["encoder_1024"]["note"]

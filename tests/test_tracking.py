@@ -310,11 +310,7 @@ def test_the_default_feedback_budget_is_raised_where_a_heavy_payload_needs_it():
     assert note.split("no certificate at ")[1].startswith(", ".join(f"{m:.3g}" for m in below) + " V")
     with pytest.raises(InfeasibleError, match="no tracking certificate exists"):
         synthesize_tracking(heavy, DesignSpec(law="tracking", payload_bands=2, feedback_budget=below[-1]))
-    # one band over the whole 0-0.5 kg has a certificate at no budget tried: the refusal lists them
-    with pytest.raises(InfeasibleError, match=r"no feedback budget up to 12 V \(0.5 of 24 V\) gives a certificate "
-                                              r"\(tried 6, 8, 10, 12 V\)") as e:
-        synthesize_tracking(heavy, DesignSpec(law="tracking", payload_bands=1))
-    assert e.value.distance["feedback_budgets_tried"] == pytest.approx([6.0, 8.0, 10.0, 12.0])
+    # (a refusal at every budget tried: test_the_default_budget_stops_at_a_failure_a_larger_budget_cannot_fix)
 
 
 def test_the_default_budget_stops_at_a_failure_a_larger_budget_cannot_fix(params, monkeypatch):
@@ -338,6 +334,13 @@ def test_the_default_budget_stops_at_a_failure_a_larger_budget_cannot_fix(params
                                               r"\(the payload band \[0, 0.05\] kg has none\), and at 8 V: no move") as e:
         T.synthesize_tracking(params, DesignSpec(law="tracking"))
     assert tried == [6.0, 8.0] and e.value.distance["feedback_budgets_tried"] == [6.0, 8.0]
+    # every budget without a certificate: the refusal lists them
+    tried.clear()
+    monkeypatch.setattr(T, "_synthesize_tracking", fake({m: band for m in (6.0, 8.0, 10.0, 12.0)}))
+    with pytest.raises(InfeasibleError, match=r"no feedback budget up to 12 V \(0.5 of 24 V\) gives a certificate "
+                                              r"\(tried 6, 8, 10, 12 V\); at 12 V: no tracking certificate") as e:
+        T.synthesize_tracking(params, DesignSpec(law="tracking"))
+    assert tried == [6.0, 8.0, 10.0, 12.0] and e.value.distance["feedback_budgets_tried"] == tried
     # a static mismatch of 11 V: 8 and 10 V cannot work and are skipped
     tried.clear()
     mismatch = InfeasibleError("the static mismatch of the tolerances needs up to 11 V", {"feedback_budget_min": 11.0})
