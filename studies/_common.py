@@ -60,6 +60,14 @@ def progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def failure_criterion(failure: str) -> str:
+    """The criterion a verify failure text names (its words: settling, not settled, overshoot, |sse|, ...)."""
+    for head in ("max e'Pe", "not settled", "diverged"):
+        if failure.startswith(head):
+            return head
+    return failure.split()[0]
+
+
 def _fmt(v) -> str:
     if v is None:
         return "-"

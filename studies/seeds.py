@@ -19,7 +19,7 @@ from __future__ import annotations
 import collections
 import math
 
-from _common import MODEL, parser, progress, record, setup
+from _common import MODEL, failure_criterion, parser, progress, record, setup
 from _tracking import tracking_design
 
 import matplotlib.pyplot as plt
@@ -37,12 +37,6 @@ def _move(r) -> tuple[float, float]:
     return round(math.degrees(r.start), 1), round(math.degrees(r.setpoint), 1)
 
 
-def _criterion(failure: str) -> str:
-    """The criterion a failure text names: its first word (settling, overshoot, |sse|, |i_a|), or two for "max e'Pe"."""
-    words = failure.split()
-    return " ".join(words[:2]) if words[0] == "max" else words[0]
-
-
 def main(argv=None) -> int:
     args = parser(__doc__.splitlines()[0]).parse_args(argv)
     dirs = setup(args)
@@ -57,7 +51,7 @@ def main(argv=None) -> int:
         s = rep.summary
         bad = [r for r in rep.runs if not r.passed]
         by_move = collections.Counter(_move(r) for r in bad)
-        crit = collections.Counter(_criterion(f) for r in bad for f in r.failures)
+        crit = collections.Counter(failure_criterion(f) for r in bad for f in r.failures)
         small = sum(1 for r in bad if abs(r.setpoint - r.start) <= math.radians(SMALL_DEG))
         classes.append((seed, small, len(bad) - small))
         sse_on = max((abs(r.metrics.steady_state_error) for r in rep.runs if r.dither), default=math.nan)

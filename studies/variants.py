@@ -26,7 +26,7 @@ import re
 import time
 import tomllib
 
-from _common import ROOT, parser, progress, record, setup
+from _common import ROOT, failure_criterion, parser, progress, record, setup
 
 import matplotlib.pyplot as plt
 
@@ -126,14 +126,6 @@ def edit_model(text: str, changes) -> str:
     return out
 
 
-def _criterion(failure: str) -> str:
-    """The criterion a failure text names (verify's words: settling, not settled, overshoot, |sse|, ...)."""
-    for head in ("max e'Pe", "not settled", "diverged"):
-        if failure.startswith(head):
-            return head
-    return failure.split()[0]
-
-
 def _one(name, base, change, changes, dirs, samples) -> dict:
     folder = dirs["gains"] / "variants"
     folder.mkdir(parents=True, exist_ok=True)
@@ -170,7 +162,7 @@ def _one(name, base, change, changes, dirs, samples) -> dict:
                         f"({'quantisation' if e['quantisation'] else 'not quantisation'})"))
     fails = [f for r in rep.runs if not r.passed for f in r.failures]
     if fails:
-        notes.append("fails on: " + ", ".join(sorted({_criterion(f) for f in fails})))
+        notes.append("fails on: " + ", ".join(sorted({failure_criterion(f) for f in fails})))
     return row | {"runs": s["runs"], "passed": s["runs"] - s["failures"],
                   "nominal passed": f"{sum(r.passed for r in nominal)}/{len(nominal)}",
                   "worst settling / T_min": s["worst_settling_ratio"], "worst overshoot [%]": s["worst_overshoot"],
