@@ -30,6 +30,7 @@ from _common import ROOT, failure_criterion, parser, progress, record, setup
 
 import matplotlib.pyplot as plt
 
+from fjr_opt._io import atomic_write
 from fjr_opt.errors import FjrError
 from fjr_opt.gainfile import write_gainfile
 from fjr_opt.params import load_params
@@ -131,7 +132,7 @@ def _one(name, base, change, changes, dirs, samples) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     model = folder / f"{name}.toml"
     text = edit_model((ROOT / "models" / base).read_text(), changes)
-    model.write_text(f"# A variant of models/{base} written by studies/variants.py: {change}.\n" + text)
+    atomic_write(model, (f"# A variant of models/{base} written by studies/variants.py: {change}.\n" + text).encode())
     row = {"variant": name, "base": base, "change": change}
     progress(f"variants: {name}: synthesize")
     import warnings
