@@ -600,7 +600,9 @@ def _register_simulate_verify(sub) -> None:
                     "2 %%, ends within 0.1 deg, keeps |i_a| within the limit, and the nominal run stays in the "
                     "certified ellipsoid E (e'Pe <= 1). Exit 0: every run passes and the certificate holds; "
                     "1: a run fails; 3: the runs pass but the certificate does not hold; 2: bad input; "
-                    "4: the fast simulator disagrees with CVODES.",
+                    "4: the fast simulator disagrees with CVODES. When tolerance samples fail, the report "
+                    "also names the sampled parameters their failures grow with (rank correlation; a diagnosis "
+                    "for what to identify, not part of the verdict).",
     )
     sp.add_argument("gains", metavar="GAINS.json")
     sp.add_argument("--samples", type=_nonneg_int, default=50, metavar="N",

@@ -110,6 +110,7 @@ from .errors import FjrError, GainFileError, NumericalError, ParameterError, Sim
 from .gainfile import validate_law
 from .params import MotorSide, Params, load_params, params_from_text
 from .plant import PARAM_NAMES
+from .sensitivity import SCORE_CAP, sensitivity_text, tolerance_sensitivity
 from .simulate import BAND_FLOOR_COUNTS, Metrics, Scenario, available_memory, band_floor, crosscheck, format_bytes, resolve_friction, step_for
 
 __all__ = [
@@ -953,6 +954,11 @@ class VerificationReport:
         again with ideal encoders (:func:`_encoder_diagnosis`), which says
         whether the encoder's quantisation drove it out. Not part of the
         verdict.
+    sensitivity : dict or None
+        When tolerance samples fail: the sampled parameters their failures
+        correlate with, per criterion
+        (:func:`fjr_opt.sensitivity.tolerance_sensitivity`). Not part of the
+        verdict.
     """
 
     spec: VerifySpec
@@ -968,6 +974,7 @@ class VerificationReport:
     numerics: Mapping = field(default_factory=dict)
     undeclared: tuple = ()
     encoder: Mapping | None = None
+    sensitivity: Mapping | None = None
 
     @property
     def tracking(self) -> bool:
@@ -1039,6 +1046,7 @@ class VerificationReport:
             "runs": [r.to_dict() for r in self.runs],
             "undeclared_payload": list(self.undeclared),
             "encoder_diagnosis": None if self.encoder is None else dict(self.encoder),
+            "tolerance_sensitivity": None if self.sensitivity is None else dict(self.sensitivity),
         })
 
     def json_text(self) -> str:
@@ -1085,6 +1093,8 @@ class VerificationReport:
         lines.append(f"criteria: settling <= {c['max_settling_time']:g} s, overshoot <= {c['max_overshoot']:g} %, "
                      f"|sse| <= {_sse_text(c)}, "
                      f"|i_a| <= {c['max_current']:g} A, no divergence")
+        if self.sensitivity is not None:
+            lines.append(sensitivity_text(self.sensitivity))
         return "\n".join(lines + self._tail())
 
     def _tracking_table(self) -> str:
@@ -1137,6 +1147,8 @@ class VerificationReport:
                          + ("" if u["would_pass"] else f" (would fail: {'; '.join(u['failures'])})"))
         if self.encoder is not None:
             lines.append(_encoder_text(self.encoder))
+        if self.sensitivity is not None:
+            lines.append(sensitivity_text(self.sensitivity))
         return "\n".join(lines + self._tail())
 
     def _tail(self) -> list[str]:
@@ -1401,6 +1413,40 @@ def _sse_text(c: Mapping) -> str:
     return own + f" (or {_counts(c)}, {math.degrees(c['sse_floor']):.3g} deg, whichever is larger)"
 
 
+def _overshoot_bound(m, crit: Mapping) -> float:
+    """The overshoot bound of one run (%): ``max_overshoot``, or the encoder floor over the step, the larger."""
+    bound = crit["max_overshoot"]
+    if crit.get("overshoot_floor") and m.step:
+        bound = max(bound, 100.0 * crit["overshoot_floor"] / abs(m.step))
+    return bound
+
+
+def _scores(m, crit: Mapping, t_min: float | None = None, dither: bool = True) -> dict[str, float]:
+    """Each criterion's value over its bound for one run (above 1 fails; the judged criteria of :func:`_judge`
+    but ``e'Pe``, which only the nominal run is judged on): what :func:`fjr_opt.sensitivity.tolerance_sensitivity`
+    correlates with the samples. A diverged run scores :data:`fjr_opt.sensitivity.SCORE_CAP` on each."""
+    if m.diverged:
+        return {k: SCORE_CAP for k in ("settling", "overshoot", "|sse|", "|i_a|")}
+    settle = (m.settling_time / (crit["settling_ratio"] * t_min) if t_min is not None
+              else m.settling_time / crit["max_settling_time"])
+    out = {"settling": min(settle, SCORE_CAP), "overshoot": m.overshoot / _overshoot_bound(m, crit),
+           "|i_a|": m.peak_current / crit["max_current"]}
+    if dither or not crit.get("sse_with_vibration_only"):
+        out["|sse|"] = abs(m.steady_state_error) / sse_limit(crit)
+    return {k: (min(v, SCORE_CAP) if not math.isnan(v) else v) for k, v in out.items()}
+
+
+def _sample_scores(runs) -> dict[str, dict[int, float]]:
+    """Each tolerance sample's worst score per criterion over its runs (:func:`_scores`)."""
+    out: dict[str, dict[int, float]] = {}
+    for r, sc in runs:
+        for k, v in sc.items():
+            if not math.isnan(v):
+                d = out.setdefault(k, {})
+                d[r.sample] = max(d.get(r.sample, -math.inf), v)
+    return out
+
+
 def _judge(m, crit: Mapping, t_min: float | None = None, on_E: bool = True, dither: bool = True) -> tuple[str, ...]:
     f = []
     if m.diverged:
@@ -1416,9 +1462,7 @@ def _judge(m, crit: Mapping, t_min: float | None = None, on_E: bool = True, dith
     elif not (m.settling_time <= crit["max_settling_time"]):
         f.append("not settled" if math.isinf(m.settling_time) else
                  f"settling {m.settling_time:.2f} s > {crit['max_settling_time']:g} s")
-    over_bound = crit["max_overshoot"]
-    if crit.get("overshoot_floor") and m.step:
-        over_bound = max(over_bound, 100.0 * crit["overshoot_floor"] / abs(m.step))
+    over_bound = _overshoot_bound(m, crit)
     if m.overshoot > over_bound:
         f.append(f"overshoot {m.overshoot:.2f} % > {over_bound:.3g} %")
     sse_bound = sse_limit(crit)
@@ -1563,13 +1607,15 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         ms, env = per[gi if src is None else src]
         metrics_all += ms
         env_all.append(env)
-    runs = []
+    runs, scored = [], []
     for (k, a, sp, d, fr), m in zip(keys, metrics_all):
         tm = tmins[(a, sp)] if tracking else None
         # E is certified for the design model at nominal parameters: the tolerance samples' feed-forward
         # mismatch is a disturbance the certificate does not bound (DESIGN §8), so their e'Pe is reported only
         fails = _judge(m, crit, tm, on_E=spec.include_nominal and k == 0, dither=d)
         runs.append(RunRecord(k, sp, d, fr, m, not fails, fails, a, tm))
+        scored.append((runs[-1], _scores(m, crit, tm, dither=d)))
+    sensitivity = tolerance_sensitivity(samples, _sample_scores(scored))
     envs = tuple(_envelope_from(e, g.scenario.final_setpoint, bool(g.scenario.dither),
                                 mv[0] if tracking else None)
                  for g, e, (mv, _) in zip(groups, env_all, runs_of))
@@ -1580,7 +1626,7 @@ def verify(gainfile_or_dict, spec: VerifySpec = VerifySpec(), *, params: Params 
         envelopes=envs, model={"name": p.name, "source": p.source, "sha256": p.sha256},
         elapsed=time.perf_counter() - t0, gains_checksum=str(gains.get("checksum", "")),
         execution=out.execution, numerics={"groups": numerics, "crosscheck_seconds": t_cc},
-        undeclared=undeclared, encoder=encoder,
+        undeclared=undeclared, encoder=encoder, sensitivity=sensitivity,
     )
 
 

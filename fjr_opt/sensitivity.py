@@ -1,0 +1,119 @@
+"""Which tolerances a verification's failing runs grow with: a diagnosis, not part of the verdict.
+
+When tolerance samples fail a criterion, the lab's question is which
+parameter to measure better. :func:`tolerance_sensitivity` answers it from the
+runs :func:`fjr_opt.verify.verify` has made, with no new simulation: for each
+criterion some sample fails, it takes each sample's worst run against that
+criterion (the run's value over its bound, above 1 a failure) and ranks the
+sampled parameters by the rank correlation of their drawn values with it
+(Spearman's ``rho`` over the samples: a run that never settles, capped at
+:data:`SCORE_CAP`, counts as the worst rank, not as an outlier that swamps the
+rest). Only ``|rho| >= 2 / sqrt(n)`` is reported: below that a correlation over
+``n`` independent samples is indistinguishable from none at about 95 % (the
+draws are independent, so ``rho`` of an unrelated parameter has a standard
+deviation of about ``1 / sqrt(n - 1)``).
+
+A parameter named here is one whose tolerance the failures depend on: narrowing
+it (``fjr-opt identify`` fits it from a lab log, docs/logs.md) is where to
+start. A correlation is not a proof of cause, and parameters drawn together
+(a motor-side file's torque and back-EMF constants are one draw) share it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy.stats import rankdata
+
+__all__ = ["MIN_SAMPLES", "SCORE_CAP", "tolerance_sensitivity", "sensitivity_text"]
+
+#: Fewer tolerance samples than this give no ranking (a correlation over fewer means little).
+MIN_SAMPLES = 8
+#: A run's value over its bound is capped here (a run that never settles, or diverged, scores this).
+SCORE_CAP = 10.0
+#: At most this many parameters are named per criterion.
+TOP = 4
+
+
+def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
+                          scores: Mapping[str, Mapping[int, float]]) -> dict | None:
+    """Rank the sampled parameters by their correlation with each failing criterion.
+
+    Parameters
+    ----------
+    samples : sequence of mapping
+        The verification's parameter samples (``samples[k]`` the drawn values
+        of sample ``k``; the nominal plant's ``{}`` and any sample without
+        draws are left out).
+    scores : mapping of criterion name to {sample index: score}
+        Each sample's worst run against the criterion: its value over its
+        bound (above 1 fails), capped at :data:`SCORE_CAP`.
+
+    Returns
+    -------
+    dict or None
+        None with fewer than :data:`MIN_SAMPLES` drawn samples or no failing
+        sample. Otherwise ``{"samples": n, "threshold": 2 / sqrt(n),
+        "criteria": [...]}``, one entry per criterion some sample fails (most
+        failing samples first): ``{"criterion", "failing_samples",
+        "parameters": [{"name", "rho", "worse_when": "high" | "low",
+        "failing_shift_pct"}, ...]}`` with ``|rho| >= threshold``, largest
+        first, at most :data:`TOP`. ``failing_shift_pct`` is the failing
+        samples' mean of the parameter against all samples' mean, in % (NaN
+        when every sample fails).
+    """
+    drawn = [k for k, s in enumerate(samples) if s]
+    if len(drawn) < MIN_SAMPLES:
+        return None
+    names = sorted({n for k in drawn for n in samples[k]})
+    n = len(drawn)
+    threshold = 2.0 / math.sqrt(n)
+    out = []
+    for crit, by_sample in scores.items():
+        y = np.array([min(float(by_sample.get(k, math.nan)), SCORE_CAP) for k in drawn])
+        ok = np.isfinite(y)
+        fail = ok & (y > 1.0)
+        if not fail.any() or ok.sum() < MIN_SAMPLES or np.ptp(y[ok]) == 0.0:
+            continue
+        params = []
+        for name in names:
+            x = np.array([float(samples[k].get(name, math.nan)) for k in drawn])
+            use = ok & np.isfinite(x)
+            if use.sum() < MIN_SAMPLES or np.ptp(x[use]) == 0.0:
+                continue
+            r = float(np.corrcoef(rankdata(x[use]), rankdata(y[use]))[0, 1])
+            if not (abs(r) >= threshold):
+                continue
+            mean = float(x[use].mean())
+            # (undefined when every sample fails: the failing samples are all of them)
+            shift = (100.0 * (float(x[use & fail].mean()) - mean) / abs(mean)
+                     if mean != 0.0 and (use & fail).any() and not (use & fail).sum() == use.sum() else math.nan)
+            params.append({"name": name, "rho": r, "worse_when": "high" if r > 0 else "low",
+                           "failing_shift_pct": shift})
+        params.sort(key=lambda d: -abs(d["rho"]))
+        out.append({"criterion": crit, "failing_samples": int(fail.sum()), "parameters": params[:TOP]})
+    if not out:
+        return None
+    out.sort(key=lambda d: -d["failing_samples"])
+    return {"samples": n, "threshold": threshold, "criteria": out}
+
+
+def sensitivity_text(d: Mapping) -> str:
+    """The report's line for :func:`tolerance_sensitivity`'s result."""
+    parts = []
+    for c in d["criteria"]:
+        head = f"{c['criterion']} ({c['failing_samples']} of {d['samples']} samples fail)"
+        if not c["parameters"]:
+            parts.append(f"{head}: no parameter above the noise")
+            continue
+        named = ", ".join(
+            f"{p['name']} {p['worse_when']} (rho = {p['rho']:+.2f}"
+            + (f"; {p['failing_shift_pct']:+.1f} % in failing samples" if math.isfinite(p["failing_shift_pct"])
+               else "") + ")" for p in c["parameters"])
+        parts.append(f"{head}: worse with {named}")
+    return (f"tolerance sensitivity (diagnosis, not part of the verdict; rank correlation over {d['samples']} samples, "
+            f"|rho| < {d['threshold']:.2f} is noise): " + "; ".join(parts)
+            + ". Narrowing a named tolerance (fjr-opt identify fits it from a lab log, docs/logs.md) is where to "
+            "start")

@@ -1,0 +1,77 @@
+"""The tolerance-sensitivity diagnosis of verify (fjr_opt.sensitivity): pure statistics over run records."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import rankdata
+
+from fjr_opt.sensitivity import MIN_SAMPLES, SCORE_CAP, sensitivity_text, tolerance_sensitivity
+
+
+def _draws(n, seed=3):
+    rng = np.random.default_rng(seed)
+    samples = [{}]  # the nominal plant, no draws
+    for _ in range(n):
+        samples.append({"a1": 1.2 * (1 + 0.1 * rng.uniform(-1, 1)), "I_L": 2e-3 * (1 + 0.1 * rng.uniform(-1, 1)),
+                        "R": 2.6 * (1 + 0.12 * rng.uniform(-1, 1)), "l": 0.3})
+    return samples
+
+
+def test_the_parameter_a_criterion_grows_with_is_named_with_its_direction_and_noise_is_not():
+    samples = _draws(40)
+    # overshoot over its bound: worse with a softer spring, nothing else matters
+    over = {k: 1.0 + 8.0 * (1.2 - s["a1"]) / 1.2 for k, s in enumerate(samples) if s}
+    # the current: worse with a larger inertia, and a run that diverged (capped)
+    cur = {k: 0.9 + 3.0 * (s["I_L"] - 2e-3) / 2e-3 for k, s in enumerate(samples) if s}
+    cur[5] = math.inf
+    # settling never fails: not reported
+    settle = {k: 0.5 for k, s in enumerate(samples) if s}
+    d = tolerance_sensitivity(samples, {"overshoot": over, "|i_a|": cur, "settling": settle})
+    assert d["samples"] == 40 and d["threshold"] == pytest.approx(2 / math.sqrt(40))
+    crits = {c["criterion"]: c for c in d["criteria"]}
+    assert set(crits) == {"overshoot", "|i_a|"}
+    o = crits["overshoot"]
+    assert o["failing_samples"] == sum(v > 1 for v in over.values())
+    assert [p["name"] for p in o["parameters"]] == ["a1"]  # R and I_L are independent draws: noise
+    p = o["parameters"][0]
+    assert p["rho"] < -0.99 and p["worse_when"] == "low"
+    fail = [s["a1"] for k, s in enumerate(samples) if s and over[k] > 1]
+    allv = [s["a1"] for s in samples if s]
+    assert p["failing_shift_pct"] == pytest.approx(100 * (np.mean(fail) - np.mean(allv)) / np.mean(allv))
+    assert p["failing_shift_pct"] < 0
+    i = crits["|i_a|"]["parameters"][0]
+    assert i["name"] == "I_L" and i["worse_when"] == "high"
+    # the diverged run entered capped, as the worst rank: the rank correlation is finite and still clear
+    x = np.array([s["I_L"] for s in samples if s])
+    y = np.array([min(cur[k], SCORE_CAP) for k, s in enumerate(samples) if s])
+    assert i["rho"] == pytest.approx(np.corrcoef(rankdata(x), rankdata(y))[0, 1])
+    assert i["rho"] > 0.9
+    assert "l" not in {q["name"] for c in d["criteria"] for q in c["parameters"]}  # not drawn: constant
+    text = sensitivity_text(d)
+    assert "overshoot (" in text and "a1 low (rho = -" in text and "I_L high" in text and "fjr-opt identify" in text
+    assert "not part of the verdict" in text
+
+
+def test_no_ranking_without_enough_samples_or_without_a_failing_sample():
+    samples = _draws(MIN_SAMPLES - 1)
+    over = {k: 2.0 * s["a1"] for k, s in enumerate(samples) if s}
+    assert tolerance_sensitivity(samples, {"overshoot": over}) is None
+    samples = _draws(30)
+    assert tolerance_sensitivity(samples, {"overshoot": {k: 0.5 * s["a1"] / 1.3 for k, s in enumerate(samples)
+                                                        if s}}) is None
+    # the nominal run alone failing is no tolerance's doing
+    assert tolerance_sensitivity(samples, {"overshoot": {0: 3.0}}) is None
+
+
+def test_a_failing_criterion_with_no_parameter_above_the_noise_says_so():
+    samples = _draws(30)
+    # failures by sample parity: unrelated to every draw
+    over = {k: 1.5 if k % 2 else 0.5 for k, s in enumerate(samples) if s}
+    d = tolerance_sensitivity(samples, {"overshoot": over})
+    c = d["criteria"][0]
+    y = np.array([over[k] for k, s in enumerate(samples) if s])
+    rs = {n: np.corrcoef(rankdata([s[n] for s in samples if s]), rankdata(y))[0, 1] for n in ("a1", "I_L", "R")}
+    assert max(abs(r) for r in rs.values()) < d["threshold"]  # this draw has none above the noise
+    assert c["failing_samples"] == 15 and c["parameters"] == []
+    assert "overshoot (15 of 30 samples fail): no parameter above the noise" in sensitivity_text(d)
