@@ -74,6 +74,19 @@ VARIANTS = (
     ("quanser_stiff", QUANSER, "the Quanser joint with a 2.5 N m/rad spring (2x)",
      {("spring", "a1"): {"value": 2.5}, ("spring", "a1_pos"): {"value": 2.5}, ("spring", "a1_neg"): {"value": 2.5}}),
 )
+#: What a lab that has identified its robot knows (``fjr-opt identify`` fits the output torque constant, the
+#: link's inertia and the spring from a log; an ohmmeter gives R): the catalogue robots with those tolerances
+#: narrowed, everything else as in models/. The changes the verify's tolerance sensitivity points at.
+_IDENTIFIED = {("motor", "torque_constant"): {"tol": 0.01}, ("motor", "backemf_constant"): {"tol": 0.01},
+               ("motor", "gear_efficiency"): {"tol": 0.01}, ("motor", "motor_efficiency"): {"tol": 0.01},
+               ("motor", "resistance"): {"tol": 0.02}, ("link", "inertia"): {"tol": 0.02, "assumed": None},
+               ("spring", "a1"): {"tol": 0.02, "assumed": None}}
+_IDENTIFIED_TEXT = ("its motor, arm and spring identified: k_t, k_m, eta_g and eta_m +-1 % (K_m,out +-1.7 %), R, the "
+                    "arm's inertia and the spring +-2 %")
+VARIANTS = VARIANTS + (
+    ("quanser_identified", QUANSER, "the Quanser joint with " + _IDENTIFIED_TEXT, _IDENTIFIED),
+    ("srv02_identified", SRV02, "the SRV02 vertical link with " + _IDENTIFIED_TEXT, _IDENTIFIED),
+)
 QUICK = ("encoder_1024",)
 
 _LINE = re.compile(r"^(?P<key>[A-Za-z0-9_]+)\s*=\s*\{(?P<body>[^}]*)\}(?P<rest>.*)$")
@@ -164,6 +177,12 @@ def _one(name, base, change, changes, dirs, samples) -> dict:
     fails = [f for r in rep.runs if not r.passed for f in r.failures]
     if fails:
         notes.append("fails on: " + ", ".join(sorted({failure_criterion(f) for f in fails})))
+    if rep.sensitivity is not None:
+        named = [f"{c['criterion']} with " + ", ".join(f"{p['name']} {p['worse_when']} ({p['rho']:+.2f})"
+                                                       for p in c["parameters"])
+                 for c in rep.sensitivity["criteria"] if c["parameters"]]
+        if named:
+            notes.append("failures grow with (rank correlation over the samples): " + "; ".join(named))
     return row | {"runs": s["runs"], "passed": s["runs"] - s["failures"],
                   "nominal passed": f"{sum(r.passed for r in nominal)}/{len(nominal)}",
                   "worst settling / T_min": s["worst_settling_ratio"], "worst overshoot [%]": s["worst_overshoot"],

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -87,3 +89,37 @@ def test_variants_study(tmp_path):
         assert f"{name}: {r['passed']}/{r['runs']} runs pass (exit {r['exit code']})" in out
     # the coarse encoder's nominal runs leave E, and the report says the quantisation drove them out
     assert "nominal runs leave E" in rows["encoder_1024"]["note"] and "(quantisation)" in rows["encoder_1024"]["note"]
+
+
+def test_the_identified_catalogue_variants_narrow_only_what_a_lab_identifies(tmp_path):
+    """The variants study's identified robots: the catalogue files with the tolerances verify's sensitivity
+    points at narrowed, every other line as it was; the files load."""
+    import tomllib
+    import warnings
+
+    sys.path.insert(0, str(ROOT / "studies"))
+    import variants
+
+    from fjr_opt.params import load_params
+
+    rows = {v[0]: v for v in variants.VARIANTS}
+    for name, base in (("quanser_identified", "quanser_rotflex.toml"), ("srv02_identified", "srv02_vertical_link.toml")):
+        _, b, _, changes = rows[name]
+        assert b == base
+        text = variants.edit_model((ROOT / "models" / base).read_text(), changes)
+        doc, ref = tomllib.loads(text), tomllib.loads((ROOT / "models" / base).read_text())
+        assert doc["spring"]["a1"]["tol"] == 0.02 and "assumed" not in doc["spring"]["a1"]
+        assert doc["motor"]["torque_constant"]["tol"] == 0.01 and ref["motor"]["torque_constant"]["tol"] == 0.12
+        for (sec, key), fields in changes.items():
+            for n, v in fields.items():
+                if v is None:
+                    ref[sec][key].pop(n, None)
+                else:
+                    ref[sec][key][n] = v
+        assert doc == ref
+        path = tmp_path / f"{name}.toml"
+        path.write_text(text)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the drive above the motor's rating
+            p = load_params(path)
+        assert p.spring.a1.rel_tol == pytest.approx(0.02) and not p.spring.a1.assumed
