@@ -4,11 +4,15 @@ When tolerance samples fail a criterion, the lab's question is which
 parameter to measure better. :func:`tolerance_sensitivity` answers it from the
 runs :func:`fjr_opt.verify.verify` has made, with no new simulation: for each
 criterion some sample fails, it takes each sample's worst run against that
-criterion (the run's value over its bound, above 1 a failure) and ranks the
-sampled parameters by the rank correlation of their drawn values with it
-(Spearman's ``rho`` over the samples: a run that never settles, capped at
-:data:`SCORE_CAP`, counts as the worst rank, not as an outlier that swamps the
-rest). Only ``|rho| >= 2 / sqrt(n)`` is reported: below that a correlation over
+criterion (the run's value over its bound, above 1 a failure), counted from the
+bound up: every passing sample ties at 1, a failing one ranks by how far it
+exceeds the bound. It ranks the sampled parameters by the rank correlation of
+their drawn values with that (Spearman's ``rho`` over the samples). So the
+ranking is about the failures and their size, not about what moves the value
+among the passing samples (a heavier declared payload slows every move, which
+says nothing about the few samples that fail), and a run that never settles,
+capped at :data:`SCORE_CAP`, is the worst rank, not an outlier that swamps the
+rest. Only ``|rho| >= 2 / sqrt(n)`` is reported: below that a correlation over
 ``n`` independent samples is indistinguishable from none at about 95 % (the
 draws are independent, so ``rho`` of an unrelated parameter has a standard
 deviation of about ``1 / sqrt(n - 1)``).
@@ -75,6 +79,7 @@ def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
         y = np.array([min(float(by_sample.get(k, math.nan)), SCORE_CAP) for k in drawn])
         ok = np.isfinite(y)
         fail = ok & (y > 1.0)
+        y = np.where(ok, np.maximum(y, 1.0), y)  # the passing samples tie at the bound
         if not fail.any() or ok.sum() < MIN_SAMPLES or np.ptp(y[ok]) == 0.0:
             continue
         params = []

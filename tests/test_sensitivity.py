@@ -35,7 +35,7 @@ def test_the_parameter_a_criterion_grows_with_is_named_with_its_direction_and_no
     assert o["failing_samples"] == sum(v > 1 for v in over.values())
     assert [p["name"] for p in o["parameters"]] == ["a1"]  # R and I_L are independent draws: noise
     p = o["parameters"][0]
-    assert p["rho"] < -0.99 and p["worse_when"] == "low"
+    assert p["rho"] < -0.85 and p["worse_when"] == "low"
     fail = [s["a1"] for k, s in enumerate(samples) if s and over[k] > 1]
     allv = [s["a1"] for s in samples if s]
     assert p["failing_shift_pct"] == pytest.approx(100 * (np.mean(fail) - np.mean(allv)) / np.mean(allv))
@@ -44,9 +44,9 @@ def test_the_parameter_a_criterion_grows_with_is_named_with_its_direction_and_no
     assert i["name"] == "I_L" and i["worse_when"] == "high"
     # the diverged run entered capped, as the worst rank: the rank correlation is finite and still clear
     x = np.array([s["I_L"] for s in samples if s])
-    y = np.array([min(cur[k], SCORE_CAP) for k, s in enumerate(samples) if s])
+    y = np.array([max(min(cur[k], SCORE_CAP), 1.0) for k, s in enumerate(samples) if s])  # passing: tie at 1
     assert i["rho"] == pytest.approx(np.corrcoef(rankdata(x), rankdata(y))[0, 1])
-    assert i["rho"] > 0.9
+    assert i["rho"] > 0.7
     assert "l" not in {q["name"] for c in d["criteria"] for q in c["parameters"]}  # not drawn: constant
     text = sensitivity_text(d)
     assert "overshoot (" in text and "a1 low (rho = -" in text and "I_L high" in text and "fjr-opt identify" in text
@@ -75,3 +75,24 @@ def test_a_failing_criterion_with_no_parameter_above_the_noise_says_so():
     assert max(abs(r) for r in rs.values()) < d["threshold"]  # this draw has none above the noise
     assert c["failing_samples"] == 15 and c["parameters"] == []
     assert "overshoot (15 of 30 samples fail): no parameter above the noise" in sensitivity_text(d)
+
+
+def test_what_moves_the_passing_samples_is_not_what_the_failures_grow_with():
+    """A payload that slows every move raises the settling ratio of all samples, the few failures come from
+    a soft spring: the ranking names the spring, not the payload (the passing samples tie at the bound)."""
+    samples = _draws(50, seed=5)
+    rng = np.random.default_rng(7)
+    for s in samples[1:]:
+        s["m_P"] = rng.uniform(0.0, 0.2)
+    a1_lo = np.quantile([s["a1"] for s in samples[1:]], 0.16)
+    settle = {k: (1.3 + 2.0 * (a1_lo - s["a1"]) if s["a1"] <= a1_lo else 0.3 + 3.0 * s["m_P"])
+              for k, s in enumerate(samples) if s}
+    # unclipped, the payload's effect on the passing samples would dominate the rank correlation
+    y = np.array([settle[k] for k in range(1, 51)])
+    raw = np.corrcoef(rankdata([s["m_P"] for s in samples[1:]]), rankdata(y))[0, 1]
+    assert raw > 2 / math.sqrt(50)
+    d = tolerance_sensitivity(samples, {"settling": settle})
+    (c,) = d["criteria"]
+    names = [p["name"] for p in c["parameters"]]
+    assert names[0] == "a1" and c["parameters"][0]["worse_when"] == "low" and "m_P" not in names
+    assert c["failing_samples"] == sum(v > 1 for v in settle.values())
