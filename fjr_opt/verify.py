@@ -1427,12 +1427,15 @@ def _scores(m, crit: Mapping, t_min: float | None = None, dither: bool = True) -
     correlates with the samples. A diverged run scores :data:`fjr_opt.sensitivity.SCORE_CAP` on each."""
     if m.diverged:
         return {k: SCORE_CAP for k in ("settling", "overshoot", "|sse|", "|i_a|")}
-    settle = (m.settling_time / (crit["settling_ratio"] * t_min) if t_min is not None
-              else m.settling_time / crit["max_settling_time"])
-    out = {"settling": min(settle, SCORE_CAP), "overshoot": m.overshoot / _overshoot_bound(m, crit),
-           "|i_a|": m.peak_current / crit["max_current"]}
+
+    def over(v, bound):  # a zero bound (--max-overshoot 0): any excess is the worst
+        return v / bound if bound > 0 else (math.inf if v > 0 else 0.0 if v == 0 else v)
+
+    settle = over(m.settling_time, crit["settling_ratio"] * t_min if t_min is not None else crit["max_settling_time"])
+    out = {"settling": settle, "overshoot": over(m.overshoot, _overshoot_bound(m, crit)),
+           "|i_a|": over(m.peak_current, crit["max_current"])}
     if dither or not crit.get("sse_with_vibration_only"):
-        out["|sse|"] = abs(m.steady_state_error) / sse_limit(crit)
+        out["|sse|"] = over(abs(m.steady_state_error), sse_limit(crit))
     return {k: (min(v, SCORE_CAP) if not math.isnan(v) else v) for k, v in out.items()}
 
 

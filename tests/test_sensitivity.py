@@ -96,3 +96,23 @@ def test_what_moves_the_passing_samples_is_not_what_the_failures_grow_with():
     names = [p["name"] for p in c["parameters"]]
     assert names[0] == "a1" and c["parameters"][0]["worse_when"] == "low" and "m_P" not in names
     assert c["failing_samples"] == sum(v > 1 for v in settle.values())
+
+
+def test_the_run_scores_are_each_criterion_over_its_bound_and_survive_a_zero_bound():
+    from fjr_opt.simulate import Metrics
+    from fjr_opt.verify import _scores
+
+    crit = {"settling_ratio": 2.0, "max_overshoot": 2.0, "overshoot_floor": 0.0, "max_current": 4.0,
+            "max_steady_state_error": math.radians(0.1), "sse_floor": 0.0, "sse_with_vibration_only": True}
+    m = Metrics(step=1.0, settling_time=1.5, overshoot=3.0, steady_state_error=math.radians(0.05), peak_V=5.0,
+                peak_V_ctrl=5.0, peak_current=2.0, ise=0.0, diverged=False, diverged_at=None)
+    sc = _scores(m, crit, t_min=0.5, dither=True)
+    assert sc == pytest.approx({"settling": 1.5, "overshoot": 1.5, "|i_a|": 0.5, "|sse|": 0.5})
+    assert "|sse|" not in _scores(m, crit, t_min=0.5, dither=False)  # judged with the vibration signal on only
+    zero = dict(crit, max_overshoot=0.0)
+    assert _scores(m, zero, t_min=0.5)["overshoot"] == SCORE_CAP
+    still = Metrics(**{**m.__dict__, "overshoot": 0.0, "settling_time": math.inf})
+    s2 = _scores(still, zero, t_min=0.5)
+    assert s2["overshoot"] == 0.0 and s2["settling"] == SCORE_CAP
+    gone = Metrics(**{**m.__dict__, "diverged": True, "diverged_at": 0.1})
+    assert set(_scores(gone, crit, t_min=0.5).values()) == {SCORE_CAP}
