@@ -68,6 +68,16 @@ def failure_criterion(failure: str) -> str:
     return failure.split()[0]
 
 
+def grows_with(sensitivity) -> str:
+    """A verify report's tolerance sensitivity as one line, e.g. ``overshoot with K_m low (-0.62), I_L high
+    (+0.50)``: the criteria some sample fails and the parameters named for each ("" when none is named)."""
+    if sensitivity is None:
+        return ""
+    return "; ".join(f"{c['criterion']} with " + ", ".join(f"{p['name']} {p['worse_when']} ({p['rho']:+.2f})"
+                                                           for p in c["parameters"])
+                     for c in sensitivity["criteria"] if c["parameters"])
+
+
 def _fmt(v) -> str:
     if v is None:
         return "-"

@@ -19,7 +19,7 @@ from __future__ import annotations
 import collections
 import math
 
-from _common import MODEL, failure_criterion, parser, progress, record, setup
+from _common import MODEL, failure_criterion, grows_with, parser, progress, record, setup
 from _tracking import tracking_design
 
 import matplotlib.pyplot as plt
@@ -62,6 +62,7 @@ def main(argv=None) -> int:
             "worst |sse|, vibration on [deg]": math.degrees(sse_on),
             "failing moves (runs)": "; ".join(f"{a:g} -> {b:g} ({n})" for (a, b), n in by_move.most_common()) or "-",
             "criteria (runs)": "; ".join(f"{c} ({n})" for c, n in crit.most_common()) or "-",
+            "failures grow with (rank correlation over the samples)": grows_with(rep.sensitivity) or "-",
         })
     fig, ax = plt.subplots(figsize=(7, 3.6))
     xs = [str(c[0]) for c in classes]

@@ -26,7 +26,7 @@ import re
 import time
 import tomllib
 
-from _common import ROOT, failure_criterion, parser, progress, record, setup
+from _common import ROOT, failure_criterion, grows_with, parser, progress, record, setup
 
 import matplotlib.pyplot as plt
 
@@ -177,12 +177,8 @@ def _one(name, base, change, changes, dirs, samples) -> dict:
     fails = [f for r in rep.runs if not r.passed for f in r.failures]
     if fails:
         notes.append("fails on: " + ", ".join(sorted({failure_criterion(f) for f in fails})))
-    if rep.sensitivity is not None:
-        named = [f"{c['criterion']} with " + ", ".join(f"{p['name']} {p['worse_when']} ({p['rho']:+.2f})"
-                                                       for p in c["parameters"])
-                 for c in rep.sensitivity["criteria"] if c["parameters"]]
-        if named:
-            notes.append("failures grow with (rank correlation over the samples): " + "; ".join(named))
+    if grows_with(rep.sensitivity):
+        notes.append("failures grow with (rank correlation over the samples): " + grows_with(rep.sensitivity))
     return row | {"runs": s["runs"], "passed": s["runs"] - s["failures"],
                   "nominal passed": f"{sum(r.passed for r in nominal)}/{len(nominal)}",
                   "worst settling / T_min": s["worst_settling_ratio"], "worst overshoot [%]": s["worst_overshoot"],

@@ -61,6 +61,8 @@ def test_seeds_study(tmp_path):
     for r in rows:
         # every run of the file's moves and the random ones, vibration on and off, samples + the nominal plant
         assert r["runs"] == (r["samples"] + 1) * moves * 2
+        # 3 samples are too few for verify's tolerance sensitivity (fjr_opt.sensitivity.MIN_SAMPLES)
+        assert r["failures grow with (rank correlation over the samples)"] == "-"
         counted = 0 if r["failing moves (runs)"] == "-" else sum(
             int(part.rsplit("(", 1)[1].rstrip(")")) for part in r["failing moves (runs)"].split("; "))
         assert counted == r["failed runs"]
@@ -123,3 +125,16 @@ def test_the_identified_catalogue_variants_narrow_only_what_a_lab_identifies(tmp
             warnings.simplefilter("ignore")  # the drive above the motor's rating
             p = load_params(path)
         assert p.spring.a1.rel_tol == pytest.approx(0.02) and not p.spring.a1.assumed
+
+
+def test_the_studies_name_what_the_failures_grow_with_as_verify_ranks_it():
+    sys.path.insert(0, str(ROOT / "studies"))
+    from _common import grows_with
+
+    sens = {"samples": 50, "threshold": 0.28, "criteria": [
+        {"criterion": "overshoot", "failing_samples": 24, "parameters": [
+            {"name": "K_m", "rho": -0.62, "worse_when": "low", "failing_shift_pct": -6.8},
+            {"name": "I_L", "rho": 0.5, "worse_when": "high", "failing_shift_pct": 2.9}]},
+        {"criterion": "|i_a|", "failing_samples": 1, "parameters": []}]}
+    assert grows_with(sens) == "overshoot with K_m low (-0.62), I_L high (+0.50)"
+    assert grows_with(None) == ""
