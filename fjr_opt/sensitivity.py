@@ -39,6 +39,9 @@ MIN_SAMPLES = 8
 SCORE_CAP = 10.0
 #: At most this many parameters are named per criterion.
 TOP = 4
+#: Sampled quantities that are not tolerances: the payload is drawn from the range the law covers and is
+#: declared to it (the plant's name for it, :data:`fjr_opt.plant.PARAM_NAMES`); identification does not narrow it.
+NOT_TOLERANCES = {"m_P": "the payload, declared: not a tolerance"}
 
 
 def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
@@ -114,7 +117,9 @@ def sensitivity_text(d: Mapping) -> str:
             parts.append(f"{head}: no parameter above the noise")
             continue
         named = ", ".join(
-            f"{p['name']} {p['worse_when']} (rho = {p['rho']:+.2f}"
+            f"{p['name']} {p['worse_when']} ("
+            + (f"{NOT_TOLERANCES[p['name']]}; " if p["name"] in NOT_TOLERANCES else "")
+            + f"rho = {p['rho']:+.2f}"
             + (f"; {p['failing_shift_pct']:+.1f} % in failing samples" if math.isfinite(p["failing_shift_pct"])
                else "") + ")" for p in c["parameters"])
         parts.append(f"{head}: worse with {named}")

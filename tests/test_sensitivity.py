@@ -95,6 +95,10 @@ def test_what_moves_the_passing_samples_is_not_what_the_failures_grow_with():
     (c,) = d["criteria"]
     names = [p["name"] for p in c["parameters"]]
     assert names[0] == "a1" and c["parameters"][0]["worse_when"] == "low" and "m_P" not in names
+    # the payload, when it is named, is said not to be a tolerance
+    heavy = {k: (1.5 + s["m_P"] if s["m_P"] > 0.17 else 0.5) for k, s in enumerate(samples) if s}
+    text = sensitivity_text(tolerance_sensitivity(samples, {"settling": heavy}))
+    assert "m_P high (the payload, declared: not a tolerance; rho = +" in text
     assert c["failing_samples"] == sum(v > 1 for v in settle.values())
 
 
