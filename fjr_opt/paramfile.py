@@ -11,7 +11,10 @@ inline table of each identified value is replaced, by ::
 (``min``/``max`` when that interval reaches zero; ``assumed`` is dropped), and a
 provenance comment (date, model and log hashes, fit kind, every estimate with
 its standard error) goes on top. Motor constants of a file with
-``referred = "motor"`` are converted back to the motor side.
+``referred = "motor"`` are converted back to the motor side, and the motor-side
+factors that enter only the identified constant (the efficiencies of ``K_m``,
+the gear's inertia and damping of ``J`` and ``F_Va``: :data:`FOLDED`) are written
+exact, so that the new file's referred constant has the identified tolerance.
 
 :func:`write_params` renders everything in memory, checks the new file by
 loading it back, and writes it (with the residual plot, if asked for) as one
@@ -43,6 +46,7 @@ from .errors import OutputExistsError, ParameterError, SuspectEstimateError
 from .params import _MOTOR_SIDE, _SCHEMA, UNITS, Params, Quantity, params_from_dict
 
 __all__ = [
+    "FOLDED",
     "LOCATION",
     "SUSPECT_FACTOR",
     "param_quantity",
@@ -128,6 +132,14 @@ def _fmt_tol(x: float) -> float:
         return 0.0
     e = math.floor(math.log10(x)) - 2
     return float(f"{math.ceil(x / 10.0**e - 1e-9) * 10.0**e:.3g}")
+
+
+#: Motor-side fields that enter only the referred constant fitted as a whole (``K_m,out = N eta_g eta_m k_t``,
+#: ``J_out = N^2 J_rotor + J_gear``, ``F_Va,out = N^2 F_rotor + F_gear``): once that constant is identified their
+#: own tolerances no longer apply (a draw of them would spread the identified constant again), so
+#: :func:`render_params` writes them exact.
+FOLDED: Mapping[str, tuple[str, ...]] = {"K_m": ("gear_efficiency", "motor_efficiency"), "J": ("gear_inertia",),
+                                        "F_Va": ("gear_viscous",)}
 
 
 def _file_targets(doc: Mapping, result):
@@ -241,6 +253,7 @@ def render_params(model_text: str, result, *, model_name: str = "",
         raise ParameterError(f"coverage must be positive, got {coverage}")
     date = date or datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     short = (result.log_sha256 or "")[:12]
+    old_motor = plain.get("motor", {}) if isinstance(plain.get("motor"), dict) else {}
     for n, path, key, v, e, motor_side in _file_targets(plain, result):
         label = ".".join(path) + "." + key
         old, table = _section(plain, path), _section(doc, path)
@@ -278,6 +291,15 @@ def render_params(model_text: str, result, *, model_name: str = "",
             fields.update(min=float(lo), max=float(hi))
         fields["note"] = note
         _put(table, key, fields)
+        if motor_side:
+            for fk in FOLDED.get(n, ()):
+                f_old = old_motor.get(fk)
+                if isinstance(f_old, dict) and any(k in f_old for k in ("tol", "min", "max")):
+                    exact = {k: v for k, v in f_old.items() if k not in ("tol", "min", "max", "note", "assumed")}
+                    exact["note"] = (f"exact since {n} at the gearbox output was identified as a whole "
+                                     f"({result.kind} fit of {result.log_source or 'log'} {short}, {date[:10]}); "
+                                     f"its tolerance was folded into {n}'s")
+                    _put(table, fk, exact)
     fit_set = f" (friction set {result.friction_set})" if result.kind == "friction" else ""
     residuals = (" (residuals weighted by each channel's noise level)"
                  if result.residual_unit == "1" else f" {result.residual_unit}")

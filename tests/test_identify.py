@@ -576,6 +576,47 @@ def test_motor_side_file_is_converted_back(params, tmp_path):
     assert 'rotor_inertia = { value = 0.000205' in new_text  # (2.2 - 0.15)/100^2
 
 
+def test_an_identified_torque_constant_keeps_its_tolerance_in_a_motor_side_file(tmp_path):
+    """K_m at the output is fitted as a whole (N eta_g eta_m k_t): the new Quanser file writes eta_g and eta_m
+    exact, so that the loaded K_m, the Monte-Carlo draws and the feed-forward's torque margin have the
+    identified tolerance, not the catalogue's efficiencies again."""
+    import warnings
+
+    from fjr_opt.synthesis.tracking import torque_margin
+    from fjr_opt.verify import sample_parameters
+
+    quanser = MODEL.parent / "quanser_rotflex.toml"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the drive above the motor's rating
+        base = load_params(quanser)
+    km0 = base.motor.torque_constant
+    assert km0.rel_tol > 0.25  # the catalogue stack: k_t, eta_g, eta_m
+    res = FitResult(kind="dynamics", names=("K_m", "J"), estimate={"K_m": 0.30, "J": 2.7e-3},
+                    stderr={"K_m": 3e-4, "J": 1e-5}, start={"K_m": km0.nominal, "J": base.motor.inertia.nominal},
+                    covariance=np.eye(2), units={}, derived={}, derived_stderr={}, sigma=1.0, residual_unit="1",
+                    n_data=100, dof=98, friction_set="no_vibration", log_source="prbs.csv", log_sha256="0" * 64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        text = render_params(quanser.read_text(), res, model_name="quanser_rotflex.toml")
+    doc = tomllib.loads(text)
+    m = doc["motor"]
+    for k in ("gear_efficiency", "motor_efficiency"):
+        assert "tol" not in m[k] and m[k]["value"] == tomllib.loads(quanser.read_text())["motor"][k]["value"]
+        assert "folded into K_m" in m[k]["note"]
+    assert "exact" not in m["resistance"].get("note", "")  # what the fit did not touch keeps its tolerance
+    assert m["resistance"]["tol"] == 0.12 and m["rotor_inertia"]["tol"] == pytest.approx(2 * 1e-5 / (2.7e-3 - 5.528e-4), rel=0.01)
+    (tmp_path / "q.toml").write_text(text)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        new = load_params(tmp_path / "q.toml")
+    km = new.motor.torque_constant
+    assert km.nominal == pytest.approx(0.30, rel=1e-9)
+    assert km.rel_tol == pytest.approx(2 * 3e-4 / 0.30, rel=0.01)  # +/- 2 sigma, nothing stacked on it
+    draws = [d["K_m"] for d in sample_parameters(new, 100, 0) if d]
+    assert max(abs(v / 0.30 - 1) for v in draws) <= km.rel_tol * (1 + 1e-9)
+    assert torque_margin(new) > 1 - 3 * km.rel_tol and torque_margin(base) < 0.85
+
+
 # ---------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------
