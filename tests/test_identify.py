@@ -617,6 +617,27 @@ def test_an_identified_torque_constant_keeps_its_tolerance_in_a_motor_side_file(
     assert torque_margin(new) > 1 - 3 * km.rel_tol and torque_margin(base) < 0.85
 
 
+def test_a_synthetic_log_of_a_stiff_armature_chooses_its_step_or_refuses():
+    """open_loop_log on the Quanser servo (L/R = 69 us, 2 ms samples): 8 RK4 steps per sample are unstable
+    there, so the default takes more (a third of L/R, the fit's rule) and agrees with a finer run; an explicit
+    unstable count is refused, not returned as NaN columns."""
+    import warnings
+
+    from fjr_opt.errors import SimulationError
+    from fjr_opt.identify import open_loop_log, prbs
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the drive above the motor's rating
+        q = load_params(MODEL.parent / "quanser_rotflex.toml")
+    V = prbs(301, amplitude=2.0, hold=(5, 20), rng=np.random.default_rng(0))
+    auto = open_loop_log(q, V, 0.002, channels=("theta1", "theta2", "i_a"))
+    fine = open_loop_log(q, V, 0.002, channels=("theta1", "theta2", "i_a"), substeps=120)
+    assert np.all(np.isfinite(auto["theta1"])) and np.abs(auto["theta1"]).max() > 0.05
+    assert np.abs(auto["theta1"] - fine["theta1"]).max() < 1e-6
+    with pytest.raises(SimulationError, match="diverged with 8 RK4 steps"):
+        open_loop_log(q, V, 0.002, substeps=8)
+
+
 # ---------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------

@@ -26,8 +26,9 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy import optimize
 
+from ..errors import SimulationError
 from ..params import Params
-from ..plant import PARAM_NAMES, PlantOptions, param_vector, spring_torque
+from ..plant import PARAM_NAMES, PlantOptions, param_dict, param_vector, spring_torque
 from .dynamics import simulate_open_loop
 
 __all__ = ["encoder", "steady_speed", "prbs", "open_loop_log", "torque_deflection_log"]
@@ -97,7 +98,7 @@ def open_loop_log(params: Params, V: Sequence[float], dt: float, *,
                   truth: Mapping[str, float] | None = None, friction: str = "no_vibration",
                   payload: float | None = None, channels: Sequence[str] = ("theta1", "theta2"),
                   rng: np.random.Generator | None = None, noise: float = 0.5,
-                  current_noise: float = 0.01, substeps: int = 8,
+                  current_noise: float = 0.01, substeps: int | None = None,
                   opts: PlantOptions = PlantOptions()) -> dict[str, np.ndarray]:
     """The log of an open-loop experiment on the simulated robot.
 
@@ -124,6 +125,8 @@ def open_loop_log(params: Params, V: Sequence[float], dt: float, *,
         Standard deviation of the current noise (A).
     substeps, opts
         RK4 steps per sample and plant structure (:func:`simulate_open_loop`).
+        Default: 8, or more where the simulated robot's armature needs them
+        (steps of at most a third of its ``L/R``, the fit's rule).
 
     Returns
     -------
@@ -132,7 +135,14 @@ def open_loop_log(params: Params, V: Sequence[float], dt: float, *,
     """
     V = np.asarray(V, dtype=float)
     p = param_vector(params, friction, payload, overrides=truth)
+    if substeps is None:
+        P = param_dict(p)
+        tau_e = float(P["L"]) / float(P["R"])
+        substeps = max(8, int(math.ceil(dt / (tau_e / 3)))) if tau_e > 0 else 8
     X = simulate_open_loop(p, V, dt, substeps=substeps, opts=opts)
+    if not np.all(np.isfinite(X)):
+        raise SimulationError(f"the synthetic log's simulation diverged with {substeps} RK4 steps per sample "
+                              f"of {dt:g} s; give more substeps")
     counts = params.controller.encoder_counts.nominal
     cols = {"time": np.arange(len(V)) * dt, "V": V}
     index = {"theta1": 0, "theta2": 2, "i_a": 4}
