@@ -29,7 +29,7 @@ RESULTS_DIR = ROOT / "studies" / "results"
 RESULTS_MD = ROOT / "studies" / "RESULTS.md"
 
 ORDER = ["paper_gains", "steps", "payload", "uncertainty", "disturbance", "q6", "current",
-         "dither", "min_time", "conservatism", "identify_demo"]
+         "dither", "min_time", "conservatism", "identify_demo", "identify_catalogue"]
 
 
 def parser(description: str) -> argparse.ArgumentParser:

@@ -138,3 +138,31 @@ def test_the_studies_name_what_the_failures_grow_with_as_verify_ranks_it():
         {"criterion": "|i_a|", "failing_samples": 1, "parameters": []}]}
     assert grows_with(sens) == "overshoot with K_m low (-0.62), I_L high (+0.50)"
     assert grows_with(None) == ""
+
+
+def test_identify_catalogue_study(tmp_path):
+    """The catalogue robot's workflow in quick mode: a synthetic log, identify, the identified file with the
+    identified K_m tolerance (the efficiencies written exact), its design and a nominal run."""
+    import tomllib
+    import warnings
+
+    from fjr_opt.params import load_params
+
+    res, out = _run("identify_catalogue", tmp_path)
+    (row,) = res["rows"]
+    assert row["model"] == "identified file" and row["passed"] == row["runs"] == 1 and row["exit code"] == 0
+    assert row["K_m at the output, +/- [%]"] < 1.0  # identified, not the catalogue's +-29 % stack
+    folder = tmp_path / "gains" / "identify_catalogue"
+    for f in ("prbs.csv", "quanser_identified.toml", "identified.json"):
+        assert (folder / f).exists()
+    doc = tomllib.loads((folder / "quanser_identified.toml").read_text())
+    assert "tol" not in doc["motor"]["gear_efficiency"] and "tol" not in doc["motor"]["motor_efficiency"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        p = load_params(folder / "quanser_identified.toml")
+    assert 100 * p.motor.torque_constant.rel_tol == pytest.approx(row["K_m at the output, +/- [%]"])
+    # the fit found the simulated robot's values (within 4 standard errors)
+    for part in res["notes"][1].split(": ", 1)[1].rstrip(".").split("; "):
+        z = float(part.rsplit(", ", 1)[1].split()[0])
+        assert abs(z) < 4, part
+    assert "identified file: 1/1 runs pass (exit 0)" in out
