@@ -294,7 +294,7 @@ def render_params(model_text: str, result, *, model_name: str = "",
         if motor_side:
             for fk in FOLDED.get(n, ()):
                 f_old = old_motor.get(fk)
-                if isinstance(f_old, dict) and any(k in f_old for k in ("tol", "min", "max")):
+                if isinstance(f_old, dict) and any(k in f_old for k in ("tol", "min", "max", "assumed")):
                     exact = {k: v for k, v in f_old.items() if k not in ("tol", "min", "max", "note", "assumed")}
                     exact["note"] = (f"exact since {n} at the gearbox output was identified as a whole "
                                      f"({result.kind} fit of {result.log_source or 'log'} {short}, {date[:10]}); "

@@ -12,10 +12,12 @@ ranking is about the failures and their size, not about what moves the value
 among the passing samples (a heavier declared payload slows every move, which
 says nothing about the few samples that fail), and a run that never settles,
 capped at :data:`SCORE_CAP`, is the worst rank, not an outlier that swamps the
-rest. Only ``|rho| >= 2 / sqrt(n)`` is reported: below that a correlation over
-``n`` independent samples is indistinguishable from none at about 95 % (the
-draws are independent, so ``rho`` of an unrelated parameter has a standard
-deviation of about ``1 / sqrt(n - 1)``).
+rest. A parameter is named only where ``|rho|`` exceeds what ``m`` unrelated
+parameters reach by chance: ``rho`` of an unrelated parameter over ``n``
+independent samples is about normal with standard deviation
+``1 / sqrt(n - 1)``, and the cutoff ``z(1 - 0.025 / m) / sqrt(n - 1)``
+(Bonferroni over the ``m`` sampled parameters) names one of them by chance in
+at most about 5 % of the criteria.
 
 A parameter named here is one whose tolerance the failures depend on: narrowing
 it (``fjr-opt identify`` fits it from a lab log, docs/logs.md) is where to
@@ -29,9 +31,9 @@ import math
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.stats import rankdata
+from scipy.stats import norm, rankdata
 
-__all__ = ["MIN_SAMPLES", "SCORE_CAP", "tolerance_sensitivity", "sensitivity_text"]
+__all__ = ["MIN_SAMPLES", "SCORE_CAP", "cutoff", "tolerance_sensitivity", "sensitivity_text"]
 
 #: Fewer tolerance samples than this give no ranking (a correlation over fewer means little).
 MIN_SAMPLES = 8
@@ -62,11 +64,12 @@ def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
     -------
     dict or None
         None with fewer than :data:`MIN_SAMPLES` drawn samples or no failing
-        sample. Otherwise ``{"samples": n, "threshold": 2 / sqrt(n),
-        "criteria": [...]}``, one entry per criterion some sample fails (most
-        failing samples first): ``{"criterion", "failing_samples",
-        "parameters": [{"name", "rho", "worse_when": "high" | "low",
-        "failing_shift_pct"}, ...]}`` with ``|rho| >= threshold``, largest
+        sample. Otherwise ``{"samples": n, "parameters_tested": m,
+        "threshold": cutoff(n, m), "criteria": [...]}``, one entry per
+        criterion some sample fails (most failing samples first):
+        ``{"criterion", "failing_samples", "parameters": [{"name", "rho",
+        "worse_when": "high" | "low", "failing_shift_pct"}, ...]}`` (empty
+        when every sample scores alike) with ``|rho|`` above the cutoff (:func:`cutoff`), largest
         first, at most :data:`TOP`. ``failing_shift_pct`` is the failing
         samples' mean of the parameter against all samples' mean, in % (NaN
         when every sample fails).
@@ -76,23 +79,27 @@ def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
         return None
     names = sorted({n for k in drawn for n in samples[k]})
     n = len(drawn)
-    threshold = 2.0 / math.sqrt(n)
+    m = max(1, sum(1 for name in names
+                   if np.ptp([float(samples[k].get(name, math.nan)) for k in drawn]) > 0.0))
     out = []
     for crit, by_sample in scores.items():
         y = np.array([min(float(by_sample.get(k, math.nan)), SCORE_CAP) for k in drawn])
         ok = np.isfinite(y)
         fail = ok & (y > 1.0)
         y = np.where(ok, np.maximum(y, 1.0), y)  # the passing samples tie at the bound
-        if not fail.any() or ok.sum() < MIN_SAMPLES or np.ptp(y[ok]) == 0.0:
+        if not fail.any() or ok.sum() < MIN_SAMPLES:
             continue
         params = []
+        if np.ptp(y[ok]) == 0.0:  # every sample scores alike: nothing to rank
+            out.append({"criterion": crit, "failing_samples": int(fail.sum()), "parameters": []})
+            continue
         for name in names:
             x = np.array([float(samples[k].get(name, math.nan)) for k in drawn])
             use = ok & np.isfinite(x)
             if use.sum() < MIN_SAMPLES or np.ptp(x[use]) == 0.0:
                 continue
             r = float(np.corrcoef(rankdata(x[use]), rankdata(y[use]))[0, 1])
-            if not (abs(r) >= threshold):
+            if not (abs(r) >= cutoff(int(use.sum()), m)):
                 continue
             mean = float(x[use].mean())
             # (undefined when every sample fails: the failing samples are all of them)
@@ -105,11 +112,33 @@ def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
     if not out:
         return None
     out.sort(key=lambda d: -d["failing_samples"])
-    return {"samples": n, "threshold": threshold, "criteria": out}
+    return {"samples": n, "parameters_tested": m, "threshold": cutoff(n, m), "criteria": out}
+
+
+def cutoff(n: int, m: int) -> float:
+    """The ``|rho|`` a parameter must reach over ``n`` samples to be named among ``m`` tested ones.
+
+    ``z(1 - 0.025 / m) / sqrt(n - 1)``: two-sided 5 %, Bonferroni over the
+    ``m`` parameters, for ``rho`` of unrelated draws about normal with
+    standard deviation ``1 / sqrt(n - 1)``.
+    """
+    return float(norm.ppf(1.0 - 0.025 / max(1, m)) / math.sqrt(max(1, n - 1)))
 
 
 def sensitivity_text(d: Mapping) -> str:
-    """The report's line for :func:`tolerance_sensitivity`'s result."""
+    """The report's line for :func:`tolerance_sensitivity`'s result.
+
+    Parameters
+    ----------
+    d : mapping
+        What :func:`tolerance_sensitivity` returned (not None).
+
+    Returns
+    -------
+    str
+        One line: per criterion, the named parameters with their direction,
+        ``rho`` and the failing samples' shift.
+    """
     parts = []
     for c in d["criteria"]:
         head = f"{c['criterion']} ({c['failing_samples']} of {d['samples']} samples fail)"
@@ -124,6 +153,6 @@ def sensitivity_text(d: Mapping) -> str:
                else "") + ")" for p in c["parameters"])
         parts.append(f"{head}: worse with {named}")
     return (f"tolerance sensitivity (diagnosis, not part of the verdict; rank correlation over {d['samples']} samples, "
-            f"|rho| < {d['threshold']:.2f} is noise): " + "; ".join(parts)
+            f"|rho| < {d['threshold']:.2f} is what {d['parameters_tested']} unrelated parameters reach by chance): " + "; ".join(parts)
             + ". Narrowing a named tolerance (fjr-opt identify fits it from a lab log, docs/logs.md) is where to "
             "start")

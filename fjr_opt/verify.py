@@ -1424,16 +1424,17 @@ def _overshoot_bound(m, crit: Mapping) -> float:
 def _scores(m, crit: Mapping, t_min: float | None = None, dither: bool = True) -> dict[str, float]:
     """Each criterion's value over its bound for one run (above 1 fails; the judged criteria of :func:`_judge`
     but ``e'Pe``, which only the nominal run is judged on): what :func:`fjr_opt.sensitivity.tolerance_sensitivity`
-    correlates with the samples. A diverged run scores :data:`fjr_opt.sensitivity.SCORE_CAP` on each."""
+    correlates with the samples. A diverged run scores :data:`fjr_opt.sensitivity.SCORE_CAP` on ``diverged``
+    alone (what :func:`_judge` reports for it), every other run 0 there."""
     if m.diverged:
-        return {k: SCORE_CAP for k in ("settling", "overshoot", "|sse|", "|i_a|")}
+        return {"diverged": SCORE_CAP}
 
     def over(v, bound):  # a zero bound (--max-overshoot 0): any excess is the worst
         return v / bound if bound > 0 else (math.inf if v > 0 else 0.0 if v == 0 else v)
 
     settle = over(m.settling_time, crit["settling_ratio"] * t_min if t_min is not None else crit["max_settling_time"])
     out = {"settling": settle, "overshoot": over(m.overshoot, _overshoot_bound(m, crit)),
-           "|i_a|": over(m.peak_current, crit["max_current"])}
+           "|i_a|": over(m.peak_current, crit["max_current"]), "diverged": 0.0}
     if dither or not crit.get("sse_with_vibration_only"):
         out["|sse|"] = over(abs(m.steady_state_error), sse_limit(crit))
     return {k: (min(v, SCORE_CAP) if not math.isnan(v) else v) for k, v in out.items()}

@@ -81,8 +81,8 @@ _IDENTIFIED = {("motor", "torque_constant"): {"tol": 0.01}, ("motor", "backemf_c
                ("motor", "gear_efficiency"): {"tol": 0.01}, ("motor", "motor_efficiency"): {"tol": 0.01},
                ("motor", "resistance"): {"tol": 0.02}, ("link", "inertia"): {"tol": 0.02, "assumed": None},
                ("spring", "a1"): {"tol": 0.02, "assumed": None}}
-_IDENTIFIED_TEXT = ("its motor, arm and spring identified: k_t, k_m, eta_g and eta_m +-1 % (K_m,out +-1.7 %), R, the "
-                    "arm's inertia and the spring +-2 %")
+_IDENTIFIED_TEXT = ("its motor, arm and spring identified: k_t, k_m, eta_g and eta_m +-1 % (K_m,out +-3 % at the "
+                    "extremes, 1.7 % root-sum-square), R, the arm's inertia and the spring +-2 %")
 VARIANTS = VARIANTS + (
     ("quanser_identified", QUANSER, "the Quanser joint with " + _IDENTIFIED_TEXT, _IDENTIFIED),
     ("srv02_identified", SRV02, "the SRV02 vertical link with " + _IDENTIFIED_TEXT, _IDENTIFIED),

@@ -615,6 +615,16 @@ def test_an_identified_torque_constant_keeps_its_tolerance_in_a_motor_side_file(
     draws = [d["K_m"] for d in sample_parameters(new, 100, 0) if d]
     assert max(abs(v / 0.30 - 1) for v in draws) <= km.rel_tol * (1 + 1e-9)
     assert torque_margin(new) > 1 - 3 * km.rel_tol and torque_margin(base) < 0.85
+    # an exact but assumed efficiency is folded too: the identified K_m is no longer marked assumed
+    src = quanser.read_text().replace('gear_efficiency = { value = 0.90, unit = "1", tol = 0.10 }',
+                                      'gear_efficiency = { value = 0.90, unit = "1", assumed = true }')
+    assert "assumed = true }" in src
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        text2 = render_params(src, res, model_name="quanser_rotflex.toml")
+        (tmp_path / "q2.toml").write_text(text2)
+        new2 = load_params(tmp_path / "q2.toml")
+    assert "assumed" not in tomllib.loads(text2)["motor"]["gear_efficiency"] and not new2.motor.torque_constant.assumed
 
 
 def test_a_synthetic_log_of_a_stiff_armature_chooses_its_step_or_refuses():

@@ -4,9 +4,9 @@ import math
 
 import numpy as np
 import pytest
-from scipy.stats import rankdata
+from scipy.stats import norm, rankdata
 
-from fjr_opt.sensitivity import MIN_SAMPLES, SCORE_CAP, sensitivity_text, tolerance_sensitivity
+from fjr_opt.sensitivity import MIN_SAMPLES, SCORE_CAP, cutoff, sensitivity_text, tolerance_sensitivity
 
 
 def _draws(n, seed=3):
@@ -28,7 +28,9 @@ def test_the_parameter_a_criterion_grows_with_is_named_with_its_direction_and_no
     # settling never fails: not reported
     settle = {k: 0.5 for k, s in enumerate(samples) if s}
     d = tolerance_sensitivity(samples, {"overshoot": over, "|i_a|": cur, "settling": settle})
-    assert d["samples"] == 40 and d["threshold"] == pytest.approx(2 / math.sqrt(40))
+    # three drawn parameters vary (a1, I_L, R; l is constant): the cutoff is Bonferroni over three
+    assert d["samples"] == 40 and d["parameters_tested"] == 3
+    assert d["threshold"] == pytest.approx(cutoff(40, 3)) == pytest.approx(norm.ppf(1 - 0.025 / 3) / math.sqrt(39))
     crits = {c["criterion"]: c for c in d["criteria"]}
     assert set(crits) == {"overshoot", "|i_a|"}
     o = crits["overshoot"]
@@ -111,7 +113,7 @@ def test_the_run_scores_are_each_criterion_over_its_bound_and_survive_a_zero_bou
     m = Metrics(step=1.0, settling_time=1.5, overshoot=3.0, steady_state_error=math.radians(0.05), peak_V=5.0,
                 peak_V_ctrl=5.0, peak_current=2.0, ise=0.0, diverged=False, diverged_at=None)
     sc = _scores(m, crit, t_min=0.5, dither=True)
-    assert sc == pytest.approx({"settling": 1.5, "overshoot": 1.5, "|i_a|": 0.5, "|sse|": 0.5})
+    assert sc == pytest.approx({"settling": 1.5, "overshoot": 1.5, "|i_a|": 0.5, "|sse|": 0.5, "diverged": 0.0})
     assert "|sse|" not in _scores(m, crit, t_min=0.5, dither=False)  # judged with the vibration signal on only
     zero = dict(crit, max_overshoot=0.0)
     assert _scores(m, zero, t_min=0.5)["overshoot"] == SCORE_CAP
@@ -119,4 +121,24 @@ def test_the_run_scores_are_each_criterion_over_its_bound_and_survive_a_zero_bou
     s2 = _scores(still, zero, t_min=0.5)
     assert s2["overshoot"] == 0.0 and s2["settling"] == SCORE_CAP
     gone = Metrics(**{**m.__dict__, "diverged": True, "diverged_at": 0.1})
-    assert set(_scores(gone, crit, t_min=0.5).values()) == {SCORE_CAP}
+    assert _scores(gone, crit, t_min=0.5) == {"diverged": SCORE_CAP}  # as _judge reports it: that alone
+
+
+def test_many_unrelated_parameters_are_rarely_named_and_a_criterion_failed_alike_is_kept():
+    """The cutoff is Bonferroni over the parameters tested: over 200 random failure patterns against 13
+    unrelated draws, at most about 5 % of them name a parameter (2/sqrt(n) named one in about half)."""
+    rng = np.random.default_rng(4)
+    named = 0
+    for trial in range(200):
+        samples = [{}] + [{f"p{j}": rng.uniform(0.9, 1.1) for j in range(13)} for _ in range(50)]
+        over = {k: (1.5 if rng.uniform() < 0.3 else 0.5) for k in range(1, 51)}
+        d = tolerance_sensitivity(samples, {"overshoot": over})
+        named += bool(d["criteria"][0]["parameters"])
+    assert named <= 0.09 * 200
+    # every sample never settles: the criterion is reported, with nothing to rank
+    samples = _draws(20)
+    d = tolerance_sensitivity(samples, {"settling": {k: math.inf for k in range(1, 21)},
+                                        "overshoot": {k: (1.2 if k == 3 else 0.5) for k in range(1, 21)}})
+    crits = {c["criterion"]: c for c in d["criteria"]}
+    assert crits["settling"]["failing_samples"] == 20 and crits["settling"]["parameters"] == []
+    assert crits["overshoot"]["failing_samples"] == 1

@@ -396,33 +396,42 @@ def test_a_range_too_narrow_for_random_moves_gets_the_files_own_only(tracking_do
     assert default_moves(doc, 4, seed=0) == ((0.0, D(0.5)), (D(0.5), 0.0))
 
 
-def test_failing_tolerance_samples_get_the_parameters_they_correlate_with(gdoc):
+def test_failing_tolerance_samples_get_the_parameters_they_correlate_with(gdoc, monkeypatch):
     """verify names the sampled parameters a failing criterion grows with (fjr_opt.sensitivity), in the
     table and the JSON, from its own runs: the JSON's samples and runs give the same ranks again."""
     from scipy.stats import rankdata
 
     # the 45 deg move cannot settle within 0.6 T_min: every sample fails on settling, and the samples
     # settle at different times, so the ranking has something to rank
-    rep = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=12, settling_ratio=0.6))
+    rep = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=20, settling_ratio=0.6))
     d = rep.to_dict()["tolerance_sensitivity"]
     assert d is not None and d == json.loads(rep.json_text())["tolerance_sensitivity"]
     assert [c["criterion"] for c in d["criteria"]] == [c["criterion"] for c in rep.sensitivity["criteria"]]
     crit = {c["criterion"]: c for c in d["criteria"]}
-    assert crit["settling"]["failing_samples"] == 12 and d["samples"] == 12
+    assert crit["settling"]["failing_samples"] == 20 and d["samples"] == 20
     assert "tolerance sensitivity (diagnosis, not part of the verdict" in rep.table()
     runs = rep.to_dict()["runs"]
-    y = np.array([next(r["settling_ratio"] for r in runs if r["sample"] == k) for k in range(1, 13)])
+    y = np.array([max(r["settling_ratio"] for r in runs if r["sample"] == k) for k in range(1, 21)])
     # a heavier declared payload gets a slower reference: it settles later
     assert crit["settling"]["parameters"][0]["name"] == "m_P"
     assert crit["settling"]["parameters"][0]["worse_when"] == "high"
     for p in crit["settling"]["parameters"]:
         assert p["failing_shift_pct"] is None  # every sample fails: no shift to give (NaN, null in JSON)
-        x = np.array([rep.samples[k][p["name"]] for k in range(1, 13)])
+        x = np.array([rep.samples[k][p["name"]] for k in range(1, 21)])
         rho = np.corrcoef(rankdata(x), rankdata(y))[0, 1]
         assert p["rho"] == pytest.approx(rho) and abs(rho) >= d["threshold"]
         assert p["worse_when"] == ("high" if rho > 0 else "low")
-    # the verdict is the runs' alone
-    assert rep.exit_code == 1
+    # each criterion's failing samples are those whose runs _judge failed on it
+    judged = {r["sample"] for r in runs if r["sample"] > 0 and any("settling" in f for f in r["failures"])}
+    assert crit["settling"]["failing_samples"] == len(judged)
+    # the verdict is the runs' alone: without the diagnosis the same runs, summary and exit code
+    import fjr_opt.verify as V
+
+    monkeypatch.setattr(V, "tolerance_sensitivity", lambda *a, **k: None)
+    bare = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=20, settling_ratio=0.6))
+    assert bare.sensitivity is None and "tolerance sensitivity" not in bare.table()
+    assert [(r.sample, r.passed, r.failures) for r in bare.runs] == [(r.sample, r.passed, r.failures) for r in rep.runs]
+    assert bare.summary == rep.summary and bare.exit_code == rep.exit_code == 1
     # too few samples for a ranking: none, and no line
     rep2 = verify(gdoc, _run_args(moves=((0.0, D(45)),), samples=3, settling_ratio=0.6))
     assert rep2.sensitivity is None and "tolerance sensitivity" not in rep2.table()

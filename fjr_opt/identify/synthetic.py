@@ -126,12 +126,17 @@ def open_loop_log(params: Params, V: Sequence[float], dt: float, *,
     substeps, opts
         RK4 steps per sample and plant structure (:func:`simulate_open_loop`).
         Default: 8, or more where the simulated robot's armature needs them
-        (steps of at most a third of its ``L/R``, the fit's rule).
+        (steps of at most a third of its ``L/R``, as the fit takes them).
 
     Returns
     -------
     dict of str to ndarray
         ``time, V`` and the channels, SI units.
+
+    Raises
+    ------
+    SimulationError
+        The simulation diverged (a non-finite state): too few ``substeps``.
     """
     V = np.asarray(V, dtype=float)
     p = param_vector(params, friction, payload, overrides=truth)
