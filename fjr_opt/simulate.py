@@ -700,8 +700,11 @@ class SimResult:
         return plot_result(self, path)
 
     def to_dict(self) -> dict:
+        """The metrics, scenario and run information, JSON-safe; the signals (``info["levels"]`` of
+        a tracking run among them) are left to :meth:`to_csv`."""
         return {"metrics": self.metrics.to_dict(), "scenario": self.scenario.to_dict(),
-                "method": self.method, "info": {k: v for k, v in self.info.items() if k != "p"}}
+                "method": self.method,
+                "info": {k: v for k, v in self.info.items() if k != "p" and not isinstance(v, np.ndarray)}}
 
 
 # ---------------------------------------------------------------------------

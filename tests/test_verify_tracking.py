@@ -252,6 +252,12 @@ def test_cli_verify_of_a_tracking_file_takes_moves(tmp_path, tracking_design):
     assert sim.returncode == 0, sim.stderr
     line = [ln for ln in sim.stdout.splitlines() if "max e'Pe" in ln][0]
     assert "stays in the certified ellipsoid" in line and 0 < float(line.split()[2]) <= 1
+    # --json of a tracking run: its per-sample e'Pe is a signal (in --csv), not a JSON field
+    sim = _cli("simulate", str(g), "--setpoint", "30", "--duration", "2", "--json")
+    assert sim.returncode == 0 and "Traceback" not in sim.stderr, sim.stderr
+    res = json.loads(sim.stdout)
+    assert res["info"]["law"] == "tracking" and 0 < res["metrics"]["max_level"] <= 1
+    assert "levels" not in res["info"]
 
 
 def test_the_steady_state_error_is_judged_with_the_vibration_signal_on_only(gdoc):
