@@ -79,8 +79,9 @@ def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
         return None
     names = sorted({n for k in drawn for n in samples[k]})
     n = len(drawn)
-    m = max(1, sum(1 for name in names
-                   if np.ptp([float(samples[k].get(name, math.nan)) for k in drawn]) > 0.0))
+    # the parameters that vary, each over the samples that draw it (nanmax/nanmin: a parameter missing
+    # from some samples still counts in the Bonferroni m)
+    m = max(1, sum(1 for name in names if _spread([float(samples[k].get(name, math.nan)) for k in drawn]) > 0.0))
     out = []
     for crit, by_sample in scores.items():
         y = np.array([min(float(by_sample.get(k, math.nan)), SCORE_CAP) for k in drawn])
@@ -113,6 +114,13 @@ def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
         return None
     out.sort(key=lambda d: -d["failing_samples"])
     return {"samples": n, "parameters_tested": m, "threshold": cutoff(n, m), "criteria": out}
+
+
+def _spread(values) -> float:
+    """``max - min`` of the finite values (0 with fewer than two)."""
+    x = np.asarray(values, dtype=float)
+    x = x[np.isfinite(x)]
+    return float(x.max() - x.min()) if x.size > 1 else 0.0
 
 
 def cutoff(n: int, m: int) -> float:

@@ -142,3 +142,14 @@ def test_many_unrelated_parameters_are_rarely_named_and_a_criterion_failed_alike
     crits = {c["criterion"]: c for c in d["criteria"]}
     assert crits["settling"]["failing_samples"] == 20 and crits["settling"]["parameters"] == []
     assert crits["overshoot"]["failing_samples"] == 1
+
+
+def test_a_parameter_missing_from_some_samples_still_counts_among_those_tested():
+    samples = _draws(40)
+    for k in (3, 7, 11):  # these samples did not draw R
+        del samples[k]["R"]
+    over = {k: 1.0 + 8.0 * (1.2 - s["a1"]) / 1.2 for k, s in enumerate(samples) if s}
+    d = tolerance_sensitivity(samples, {"overshoot": over})
+    # a1, I_L and R vary (R over the 37 samples that draw it); l is constant
+    assert d["parameters_tested"] == 3 and d["threshold"] == pytest.approx(cutoff(40, 3))
+    assert [p["name"] for p in d["criteria"][0]["parameters"]] == ["a1"]
