@@ -38,7 +38,7 @@ from .errors import ModelError
 from .params import Params
 from .plant import PlantOptions, equilibrium, full_model, param_dict, param_vector, rk4
 
-__all__ = ["MinTimeResult", "min_time_step"]
+__all__ = ["MinTimeResult", "min_time_step", "time_estimate"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,26 @@ class MinTimeResult:
     status: str
     iterations: int
     armature: str = "full"
+
+
+def time_estimate(params: Params, theta_0: float, theta_d: float, *, payload: float | None = None,
+                  v_max: float | None = None, i_max: float | None = None) -> float:
+    """A rough rest-to-rest time (s) of the rigid robot: bang-bang at the stall torque, speed-limited.
+
+    The motor and the link as one rigid inertia ``J + I_L + m_P l^2``, driven
+    at ``K_m min(i_max, V_lim / R)`` (gravity, friction and the spring left
+    out), its speed limited to ``V_lim / K_b``. Used as an initial guess of
+    ``T`` (within a factor of about 1.5 of ``T_min`` on the robots of
+    ``models/``), not as a bound.
+    """
+    P = param_dict(param_vector(params, "no_vibration", payload=payload))
+    v = params.motor.voltage_limit.nominal if v_max is None else v_max
+    i = min(params.motor.current_max.nominal if i_max is None else i_max, v / P["R"])
+    acc = P["K_m"] * i / (P["J"] + P["I_L"] + P["m_P"] * P["l"] ** 2)
+    d, w = abs(theta_d - theta_0), v / P["K_b"]
+    if d <= 0 or acc <= 0:
+        return 1.0
+    return float(d / w + w / acc if np.sqrt(d * acc) > w else 2.0 * np.sqrt(d / acc))
 
 
 def _rk4(f, x, u, td, p, h, n):
@@ -109,7 +129,8 @@ def min_time_step(
     v_max, i_max : float, optional
         Limits (default: the drive's voltage limit and the motor's i_max).
     T_guess : float
-        Initial guess of ``T`` (s).
+        Initial guess of ``T`` (s). Where IPOPT fails from it, the solve is
+        retried from :func:`time_estimate` and from twice and half of it.
     armature : {"auto", "full", "quasi-static"}
         The armature's model (module docstring); ``"auto"`` takes the
         quasi-static one when ``L/R`` is shorter than the RK4 substep at
@@ -163,19 +184,27 @@ def min_time_step(
         for k in (slice(0, N), slice(1, N + 1)):
             opti.subject_to(opti.bounded(-i_max, (U - P["K_b"] * X[3, k]) / P["R"], i_max))
     opti.subject_to(opti.bounded(-v_max, U, v_max))
-    opti.set_initial(T, T_guess)
     s = np.linspace(0, 1, N + 1)
-    opti.set_initial(X, np.outer(x0[:nx], 1 - s) + np.outer(xf[:nx], s))
-    opti.set_initial(U, np.sign(theta_d - theta_0) * v_max * 0.5)
     opti.solver("ipopt", {"print_time": False},
                 {"print_level": 0, "max_iter": 3000, "tol": 1e-8, "sb": "yes"})
-    try:
-        sol = opti.solve()
-    except RuntimeError:
-        st = opti.stats()
-        raise ModelError(
-            f"minimum-time step to {np.degrees(theta_d):.1f} deg: IPOPT failed ({st.get('return_status')})"
-        ) from None
+    # IPOPT can stop at a point of local infeasibility from one initial guess and solve from another (a
+    # step of 18 deg on a small servo, T_min 0.17 s, failed from T_guess = 1.5 s): retry from the plant's
+    # own estimate, then twice and half of it
+    est = time_estimate(params, theta_0, theta_d, payload=payload, v_max=v_max, i_max=i_max)
+    failed = []
+    for guess in (T_guess, est, 2.0 * est, 0.5 * est):
+        guess = float(min(max(guess, 0.05), 20.0))
+        opti.set_initial(T, guess)
+        opti.set_initial(X, np.outer(x0[:nx], 1 - s) + np.outer(xf[:nx], s))
+        opti.set_initial(U, np.sign(theta_d - theta_0) * v_max * 0.5)
+        try:
+            sol = opti.solve()
+            break
+        except RuntimeError:
+            failed.append(f"{opti.stats().get('return_status')} from T = {guess:.3g} s")
+    else:
+        raise ModelError(f"minimum-time step to {np.degrees(theta_d):.1f} deg: IPOPT failed from every initial "
+                         f"guess ({'; '.join(failed)})")
     st = sol.stats()
     Tv = float(sol.value(T))
     x = np.array(sol.value(X)).T
