@@ -34,8 +34,7 @@ import warnings
 
 import numpy as np
 from _common import ROOT, grows_with, parser, progress, record, setup
-
-import matplotlib.pyplot as plt
+from variants import pass_figure
 
 from fjr_opt.gainfile import write_gainfile
 from fjr_opt.identify import identify, open_loop_log, prbs, write_params
@@ -119,18 +118,8 @@ def main(argv=None) -> int:
         progress(f"identify_catalogue: design for the {label}")
         row, _ = _design_and_verify(params, folder, stem, spec)
         rows.append({"model": label, **row})
-    fig, ax = plt.subplots(figsize=(7, 3.2))
-    ax.barh([r["model"] for r in rows][::-1], [r["passed"] / r["runs"] for r in rows][::-1],
-            color=["tab:green" if r["exit code"] == 0 else "tab:orange" for r in rows][::-1])
-    for k, r in enumerate(rows[::-1]):
-        ax.text(0.01, k, f"{r['passed']}/{r['runs']}", va="center", fontsize=8)
-    ax.set_xlim(0, 1)
-    ax.set_xlabel(f"fraction of verify's runs that pass ({samples} samples + the nominal plant)")
-    ax.set_title("Quanser joint: the default design before and after identification")
-    fig.tight_layout()
-    png = dirs["figures"] / "identify_catalogue.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+    png = pass_figure(rows, samples, "Quanser joint: the default design before and after identification",
+                      dirs["figures"] / "identify_catalogue.png", label="model")
     fit_text = "; ".join(f"{r['parameter']} {r['estimate']:.5g} (truth {r['truth']:.5g}, catalogue "
                          f"{r['catalogue']:.5g}, {r['error / sigma']:+.1f} sigma)" for r in fit_rows)
     cols_ = ["model", "K_m at the output, +/- [%]", "least decay rate [1/s]", "runs", "passed", "exit code",

@@ -88,6 +88,10 @@ VARIANTS = VARIANTS + (
     ("srv02_identified", SRV02, "the SRV02 vertical link with " + _IDENTIFIED_TEXT, _IDENTIFIED),
 )
 QUICK = ("encoder_1024",)
+#: The table's columns (:func:`run_variant`'s row).
+COLUMNS = ["variant", "base", "change", "synthesize", "feedback budget [V]", "least decay rate [1/s]", "runs",
+           "passed", "nominal passed", "worst settling / T_min", "worst overshoot [%]", "worst |sse| [deg]",
+           "exit code", "synthesis [s]", "verify [s]", "note"]
 
 _LINE = re.compile(r"^(?P<key>[A-Za-z0-9_]+)\s*=\s*\{(?P<body>[^}]*)\}(?P<rest>.*)$")
 _FIELD = re.compile(r'\s*([A-Za-z0-9_]+)\s*=\s*("(?:[^"\\]|\\.)*"|[^,"]+?)\s*(?:,|$)')
@@ -140,14 +144,19 @@ def edit_model(text: str, changes) -> str:
     return out
 
 
-def _one(name, base, change, changes, dirs, samples) -> dict:
-    folder = dirs["gains"] / "variants"
+def run_variant(name, base, change, changes, dirs, samples, *, folder: str = "variants",
+                writer: str = "studies/variants.py", moves=None) -> dict:
+    """One variant through the main-job pattern: its model file written to ``gains/FOLDER/``, the default
+    design synthesised and written beside it, verify with ``samples`` samples (and ``moves`` as fractions
+    of the setpoint range's end, ``((from, to), ...)``, instead of the file's moves and the random ones);
+    the table row (a refusal is a row with its message)."""
+    study, folder = folder, dirs["gains"] / folder
     folder.mkdir(parents=True, exist_ok=True)
     model = folder / f"{name}.toml"
     text = edit_model((ROOT / "models" / base).read_text(), changes)
-    atomic_write(model, (f"# A variant of models/{base} written by studies/variants.py: {change}.\n" + text).encode())
+    atomic_write(model, (f"# A variant of models/{base} written by {writer}: {change}.\n" + text).encode())
     row = {"variant": name, "base": base, "change": change}
-    progress(f"variants: {name}: synthesize")
+    progress(f"{study}: {name}: synthesize")
     import warnings
 
     with warnings.catch_warnings():
@@ -161,9 +170,16 @@ def _one(name, base, change, changes, dirs, samples) -> dict:
     doc = write_gainfile(folder / f"{name}.json", td)
     row |= {"synthesize": "certified", "synthesis [s]": time.perf_counter() - t0,
             "feedback budget [V]": td.law.feedback_budget, "least decay rate [1/s]": min(b.decay_rate for b in td.bands)}
-    progress(f"variants: {name}: verify, {samples} samples")
+    progress(f"{study}: {name}: verify, {samples} samples")
     t1 = time.perf_counter()
-    rep = verify(doc, VerifySpec(samples=samples), params=params)
+    spec = VerifySpec(samples=samples)
+    if moves is not None:
+        end = max(float(v) for v in doc["setpoints"])
+        spec = VerifySpec(samples=samples, moves=tuple((a * end, b * end) for a, b in moves), random_moves=0)
+    try:
+        rep = verify(doc, spec, params=params)
+    except FjrError as exc:  # verify could not run (a minimum time it could not compute): a result too
+        return row | {"exit code": exc.exit_code, "note": "verify could not run: " + str(exc).replace("\n", " ")}
     s = rep.summary
     nominal = [r for r in rep.runs if r.sample == 0]
     notes = list(td.law_notes)
@@ -186,33 +202,46 @@ def _one(name, base, change, changes, dirs, samples) -> dict:
                   "exit code": s["exit_code"], "note": "; ".join(notes) or "-"}
 
 
+def pass_figure(rows, samples: int, title: str, png, label: str = "variant"):
+    """A bar per row (named by its ``label`` field): the fraction of verify's runs that pass, green where all
+    do, red where synthesize refused (a row without a ``synthesize`` field was certified); written to
+    ``png``, returned."""
+    fig, ax = plt.subplots(figsize=(8, 0.32 * len(rows) + 1.4))
+    names = [r[label] for r in rows][::-1]
+    refused = [r.get("synthesize", "certified") == "refused" or "runs" not in r for r in rows][::-1]
+    frac = [0.0 if no else r["passed"] / r["runs"] for r, no in zip(rows[::-1], refused)]
+    colors = ["tab:red" if no else "tab:green" if f == 1.0 else "tab:orange" for f, no in zip(frac, refused)]
+    ax.barh(names, frac, color=colors)
+    for k, (r, no) in enumerate(zip(rows[::-1], refused)):
+        text = (f"{r['passed']}/{r['runs']}" if not no else "refused by synthesize"
+                if r.get("synthesize") == "refused" else "verify could not run")
+        ax.text(0.01, k, text, va="center", fontsize=7)
+    ax.set_xlim(0, 1)
+    ax.set_xlabel(f"fraction of verify's runs that pass ({samples} samples + the nominal plant)")
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
+
+
+def print_rows(rows) -> None:
+    """A line per row: its runs passed, or why it has none."""
+    for r in rows:
+        print(f"{r['variant']}: " + (f"{r['passed']}/{r['runs']} runs pass (exit {r['exit code']})" if "runs" in r
+                                      else f"refused: {r['note']}" if r["synthesize"] == "refused" else r["note"]))
+
+
 def main(argv=None) -> int:
     args = parser(__doc__.splitlines()[0]).parse_args(argv)
     dirs = setup(args)
     samples = 0 if args.quick else SAMPLES
     chosen = [v for v in VARIANTS if not args.quick or v[0] in QUICK]
-    rows = [_one(*v, dirs, samples) for v in chosen]
-    fig, ax = plt.subplots(figsize=(8, 0.32 * len(rows) + 1.4))
-    names = [r["variant"] for r in rows][::-1]
-    frac = [(r["passed"] / r["runs"]) if r["synthesize"] == "certified" else 0.0 for r in rows][::-1]
-    colors = ["tab:green" if f == 1.0 else "tab:orange" if r["synthesize"] == "certified" else "tab:red"
-              for f, r in zip(frac, rows[::-1])]
-    ax.barh(names, frac, color=colors)
-    for k, r in enumerate(rows[::-1]):
-        ax.text(0.01, k, "refused by synthesize" if r["synthesize"] == "refused" else
-                f"{r['passed']}/{r['runs']}", va="center", fontsize=7)
-    ax.set_xlim(0, 1)
-    ax.set_xlabel(f"fraction of verify's runs that pass ({samples} samples + the nominal plant)")
-    ax.set_title("Variants of the robots in models/, one change each: the default design")
-    fig.tight_layout()
-    png = dirs["figures"] / "variants.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
-    cols = ["variant", "base", "change", "synthesize", "feedback budget [V]", "least decay rate [1/s]", "runs",
-            "passed", "nominal passed", "worst settling / T_min", "worst overshoot [%]", "worst |sse| [deg]",
-            "exit code", "synthesis [s]", "verify [s]", "note"]
+    rows = [run_variant(*v, dirs, samples) for v in chosen]
+    png = pass_figure(rows, samples, "Variants of the robots in models/, one change each: the default design",
+                      dirs["figures"] / "variants.png")
     ok = sum(1 for r in rows if r.get("exit code") == 0)
-    record(dirs, "variants", "Robots that are not in models/: one change at a time (variants)", cols, rows, [png],
+    record(dirs, "variants", "Robots that are not in models/: one change at a time (variants)", COLUMNS, rows, [png],
            notes=[f"Each variant's model file and gain file are in gains/variants/; the default DesignSpec(), then "
                   f"verify with its defaults and --samples {samples} (the file's moves and "
                   f"{VerifySpec().random_moves} random ones, vibration on and off).",
@@ -220,9 +249,7 @@ def main(argv=None) -> int:
                   f"{sum(1 for r in rows if r['synthesize'] == 'refused')} are refused by synthesize with the "
                   "reason in the note."],
            quick=args.quick)
-    for r in rows:
-        print(f"{r['variant']}: " + (f"{r['passed']}/{r['runs']} runs pass (exit {r['exit code']})"
-                                      if r["synthesize"] == "certified" else f"refused: {r['note']}"))
+    print_rows(rows)
     return 0
 
 
