@@ -101,6 +101,51 @@ def test_variants_study(tmp_path):
     assert "nominal runs leave E" in rows["encoder_1024"]["note"] and "(quantisation)" in rows["encoder_1024"]["note"]
 
 
+def test_random_robots_study(tmp_path):
+    import tomllib
+
+    from fjr_opt.gainfile import read_gainfile
+
+    res, out = _run("random_robots", tmp_path)
+    [r] = res["rows"]
+    assert r["variant"] == "robot_00_ahar" and r["base"] == "ahar_lab_fjr.toml"
+    folder = tmp_path / "gains" / "random_robots"
+    model = (folder / "robot_00_ahar.toml").read_text()
+    assert model.startswith("# A variant of models/ahar_lab_fjr.toml written by studies/random_robots.py: ")
+    doc, base = tomllib.loads(model), tomllib.loads((ROOT / "models" / "ahar_lab_fjr.toml").read_text())
+    assert doc["spring"]["a1"]["value"] != base["spring"]["a1"]["value"]  # drawn, not the base's
+    assert doc["motor"]["torque_constant"] == base["motor"]["torque_constant"]  # not drawn: as it was
+    g = read_gainfile(folder / "robot_00_ahar.json")
+    assert g["model"]["sha256"] == __import__("hashlib").sha256(model.encode()).hexdigest()
+    # quick mode: the nominal runs only, and on this robot every one passes
+    assert r["synthesize"] == "certified" and r["nominal passed"] == f"{r['runs']}/{r['runs']}" and r["exit code"] == 0
+    assert f"robot_00_ahar: {r['runs']}/{r['runs']} runs pass (exit 0)" in out
+
+
+def test_random_robots_are_reproducible_and_drawn_within_their_ranges():
+    sys.path.insert(0, str(ROOT / "studies"))
+    import random_robots as rr
+
+    a, b = rr.robots(), rr.robots()
+    assert [x[:3] for x in a] == [x[:3] for x in b] and len(a) == rr.ROBOTS
+    assert [x[1] for x in a[:3]] == ["ahar_lab_fjr.toml", "quanser_rotflex.toml", "srv02_vertical_link.toml"]
+    assert rr.robots(3, seed=1)[0][2] != a[0][2]
+    for name, base, _, ch in a:
+        ref = tomllib_load(ROOT / "models" / base)
+        for (sec, key), lo_hi in ((("spring", "a1"), rr.SPRING), (("link", "mass"), rr.MASS),
+                                  (("drive", "voltage_limit"), rr.DRIVE)):
+            f = ch[(sec, key)]["value"] / ref[sec][key]["value"]
+            assert lo_hi[0] <= f <= lo_hi[1], (name, key, f)
+        assert ch[("controller", "sample_time")]["value"] in rr.SAMPLE_MS
+        assert ch[("controller", "velocity_filter_cutoff")]["value"] <= 250.0 / ch[("controller", "sample_time")]["value"]
+
+
+def tomllib_load(path):
+    import tomllib
+
+    return tomllib.loads(path.read_text())
+
+
 def test_the_identified_catalogue_variants_narrow_only_what_a_lab_identifies(tmp_path):
     """The variants study's identified robots: the catalogue files with the tolerances verify's sensitivity
     points at narrowed, every other line as it was; the files load."""
