@@ -79,7 +79,7 @@ def tolerance_sensitivity(samples: Sequence[Mapping[str, float]],
         return None
     names = sorted({n for k in drawn for n in samples[k]})
     n = len(drawn)
-    # the parameters that vary, each over the samples that draw it (nanmax/nanmin: a parameter missing
+    # the parameters that vary, each over the samples that draw it (its finite values: a parameter missing
     # from some samples still counts in the Bonferroni m)
     m = max(1, sum(1 for name in names if _spread([float(samples[k].get(name, math.nan)) for k in drawn]) > 0.0))
     out = []

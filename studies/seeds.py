@@ -18,8 +18,8 @@ get shorter (the nominal settling ratio of the longest move without the
 vibration signal is a column), and the certificate and the tolerance set
 get less feedback. The table shows what the split buys and what it costs.
 
-Quick mode: seeds 0 and 1 on the default design and seed 0 on the second,
-3 samples each (the plumbing, not the figures).
+Quick mode: seed 0 on each design, 3 samples, the longest move and a move
+back part-way (the plumbing, not the figures).
 """
 
 from __future__ import annotations
@@ -42,6 +42,11 @@ SEEDS = (0, 1, 2, 3)
 SAMPLES = 200
 #: The second design's feedback budget (V): 5 V of the paper's 24 V, against the default's quarter (6 V).
 SPLIT_V = 5.0
+#: Quick mode's moves, from the setpoint range's end (rad).
+def QUICK_MOVES(end: float) -> tuple[tuple[float, float], ...]:
+    return ((0.0, end), (end, 0.3 * end))
+
+
 #: Moves of at most this size (deg) count as small in the figure.
 SMALL_DEG = 20.0
 
@@ -50,10 +55,14 @@ def _move(r) -> tuple[float, float]:
     return round(math.degrees(r.start), 1), round(math.degrees(r.setpoint), 1)
 
 
-def _row(label: str, doc: dict, seed: int, samples: int, params) -> tuple[dict, int, int]:
+def _row(label: str, doc: dict, seed: int, samples: int, params, quick: bool) -> tuple[dict, int, int]:
     """One design's verify on one seed: its table row, and its failing runs on small and larger moves."""
     progress(f"seeds: {label}, verify, {samples} samples, seed {seed}")
-    rep = verify(doc, VerifySpec(samples=samples, seed=seed), params=params)
+    spec = VerifySpec(samples=samples, seed=seed)
+    if quick:  # verify's minimum times cost about 2 s a move: the longest move, and back part-way
+        end = max(float(v) for v in doc["setpoints"])
+        spec = VerifySpec(samples=samples, seed=seed, moves=QUICK_MOVES(end))
+    rep = verify(doc, spec, params=params)
     s = rep.summary
     bad = [r for r in rep.runs if not r.passed]
     by_move = collections.Counter(_move(r) for r in bad)
@@ -81,7 +90,7 @@ def main(argv=None) -> int:
     args = parser(__doc__.splitlines()[0]).parse_args(argv)
     dirs = setup(args)
     params = load_params(MODEL)
-    seeds = SEEDS[:2] if args.quick else SEEDS
+    seeds = SEEDS[:1] if args.quick else SEEDS
     samples = 3 if args.quick else SAMPLES
     td, doc, gain_path, wall = tracking_design(params, dirs, "seeds")
     progress(f"seeds: the design with a {SPLIT_V:g} V feedback budget")
@@ -91,12 +100,12 @@ def main(argv=None) -> int:
     name2 = f"seeds_feedback_{SPLIT_V:g}V.json"
     doc2 = write_gainfile(dirs["gains"] / name2, td2)
     designs = ((f"default (feedback {td.law.feedback_budget:g} V)", doc, seeds, ""),
-               (f"feedback {td2.law.feedback_budget:g} V", doc2, seeds[:1] if args.quick else seeds,
+               (f"feedback {td2.law.feedback_budget:g} V", doc2, seeds,
                 f" ({td2.law.feedback_budget:g} V)"))
     rows, classes = [], []
     for label, gdoc, design_seeds, tag in designs:
         for seed in design_seeds:
-            row, small, large = _row(label, gdoc, seed, samples, params)
+            row, small, large = _row(label, gdoc, seed, samples, params, args.quick)
             rows.append(row)
             classes.append((f"{seed}{tag}", small, large))
     fig, ax = plt.subplots(figsize=(8, 3.8))

@@ -204,8 +204,8 @@ def run_variant(name, base, change, changes, dirs, samples, *, folder: str = "va
 
 def pass_figure(rows, samples: int, title: str, png, label: str = "variant"):
     """A bar per row (named by its ``label`` field): the fraction of verify's runs that pass, green where all
-    do, red where synthesize refused (a row without a ``synthesize`` field was certified); written to
-    ``png``, returned."""
+    do, red where synthesize refused or verify could not run (a row without a ``synthesize`` field was
+    certified); written to ``png``, returned."""
     fig, ax = plt.subplots(figsize=(8, 0.32 * len(rows) + 1.4))
     names = [r[label] for r in rows][::-1]
     refused = [r.get("synthesize", "certified") == "refused" or "runs" not in r for r in rows][::-1]

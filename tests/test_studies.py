@@ -51,12 +51,9 @@ def test_package_exports_resolve():
 
 
 def test_seeds_study(tmp_path):
-    from fjr_opt.verify import VerifySpec
-
     res, out = _run("seeds", tmp_path)
     rows = res["rows"]
-    assert [(r["design"], r["seed"]) for r in rows] == [("default (feedback 6 V)", 0), ("default (feedback 6 V)", 1),
-                                                         ("feedback 5 V", 0)]
+    assert [(r["design"], r["seed"]) for r in rows] == [("default (feedback 6 V)", 0), ("feedback 5 V", 0)]
     doc = json.loads((tmp_path / "gains" / "seeds_tracking.json").read_text())
     doc5 = json.loads((tmp_path / "gains" / "seeds_feedback_5V.json").read_text())
     assert doc["tracking"]["feedback_budget"] == 6.0 and doc5["tracking"]["feedback_budget"] == 5.0
@@ -64,8 +61,8 @@ def test_seeds_study(tmp_path):
     # without the vibration signal gets shorter
     assert doc5["tracking"]["v_budget"] == pytest.approx(doc["tracking"]["v_budget"] + 1.0)
     col = "nominal settling / T_min, 0 -> 150 deg, vibration off"
-    assert 1.0 < rows[2][col] < rows[0][col] == pytest.approx(rows[1][col])
-    moves = len(doc["tracking"]["moves"]) + VerifySpec().random_moves
+    assert 1.0 < rows[1][col] < rows[0][col]
+    moves = 2  # quick mode: the longest move and a move back part-way (studies/seeds.py QUICK_MOVES)
     for r in rows:
         # every run of the file's moves and the random ones, vibration on and off, samples + the nominal plant
         assert r["runs"] == (r["samples"] + 1) * moves * 2
