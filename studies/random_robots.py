@@ -22,7 +22,7 @@ import random
 import tomllib
 
 from _common import ROOT, parser, record, setup
-from variants import COLUMNS, PAPER, QUANSER, SRV02, pass_figure, print_rows, run_variant
+from variants import COLUMNS, PAPER, QUANSER, QUICK_MOVES, SRV02, pass_figure, print_rows, run_variant
 
 from fjr_opt.verify import VerifySpec
 
@@ -34,8 +34,6 @@ MASS, LENGTH, INERTIA = (0.5, 2.0), (0.7, 1.4), (0.5, 2.0)
 SPRING, RESISTANCE, MOTOR_INERTIA, DRIVE, PAYLOAD = (0.4, 3.0), (0.6, 1.5), (0.5, 2.0), (0.6, 1.25), (0.5, 1.5)
 SAMPLE_MS = (1.0, 2.0, 5.0, 10.0)
 RANGE_DEG = (45.0, 60.0, 90.0, 120.0, 150.0, 170.0)
-#: Quick mode's moves, as fractions of the setpoint range's end (verify's minimum times cost about 2 s a move).
-QUICK_MOVES = ((0.0, 1.0), (1.0, 0.3))
 #: The chance that a vertical robot is drawn horizontal (g = 0).
 HORIZONTAL = 1.0 / 3.0
 

@@ -15,8 +15,8 @@ result too.
 
     python studies/variants.py [--quick] [--out DIR]
 
-Quick mode: one variant (the 1024-count encoder), the nominal runs only
-(the plumbing, not the figures).
+Quick mode: one variant (the 1024-count encoder), the nominal runs of two
+moves only (the plumbing, not the figures).
 """
 
 from __future__ import annotations
@@ -88,6 +88,8 @@ VARIANTS = VARIANTS + (
     ("srv02_identified", SRV02, "the SRV02 vertical link with " + _IDENTIFIED_TEXT, _IDENTIFIED),
 )
 QUICK = ("encoder_1024",)
+#: Quick mode's moves, as fractions of the setpoint range's end.
+QUICK_MOVES = ((0.0, 1.0), (1.0, 0.3))
 #: The table's columns (:func:`run_variant`'s row).
 COLUMNS = ["variant", "base", "change", "synthesize", "feedback budget [V]", "least decay rate [1/s]", "runs",
            "passed", "nominal passed", "worst settling / T_min", "worst overshoot [%]", "worst |sse| [deg]",
@@ -237,7 +239,8 @@ def main(argv=None) -> int:
     dirs = setup(args)
     samples = 0 if args.quick else SAMPLES
     chosen = [v for v in VARIANTS if not args.quick or v[0] in QUICK]
-    rows = [run_variant(*v, dirs, samples) for v in chosen]
+    # quick: two moves (verify's minimum times cost about 2 s a move)
+    rows = [run_variant(*v, dirs, samples, moves=QUICK_MOVES if args.quick else None) for v in chosen]
     png = pass_figure(rows, samples, "Variants of the robots in models/, one change each: the default design",
                       dirs["figures"] / "variants.png")
     ok = sum(1 for r in rows if r.get("exit code") == 0)
