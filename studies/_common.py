@@ -32,6 +32,16 @@ ORDER = ["paper_gains", "steps", "payload", "uncertainty", "disturbance", "q6", 
          "dither", "min_time", "conservatism", "identify_demo", "identify_catalogue"]
 
 
+#: Quick mode's verify moves, as fractions of the setpoint range's end: the longest move and a move back
+#: part-way (verify's minimum times cost about 2 s a move).
+QUICK_MOVES = ((0.0, 1.0), (1.0, 0.3))
+
+
+def quick_moves(end: float) -> tuple[tuple[float, float], ...]:
+    """:data:`QUICK_MOVES` from a setpoint range's end (rad)."""
+    return tuple((a * end, b * end) for a, b in QUICK_MOVES)
+
+
 def parser(description: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--quick", action="store_true",

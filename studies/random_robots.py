@@ -21,8 +21,8 @@ import math
 import random
 import tomllib
 
-from _common import ROOT, parser, record, setup
-from variants import COLUMNS, PAPER, QUANSER, QUICK_MOVES, SRV02, pass_figure, print_rows, run_variant
+from _common import QUICK_MOVES, ROOT, parser, record, setup
+from variants import COLUMNS, PAPER, QUANSER, SRV02, pass_figure, print_rows, run_variant
 
 from fjr_opt.verify import VerifySpec
 

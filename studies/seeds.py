@@ -28,7 +28,7 @@ import collections
 import math
 import time
 
-from _common import MODEL, failure_criterion, grows_with, parser, progress, record, setup
+from _common import MODEL, failure_criterion, grows_with, parser, progress, quick_moves, record, setup
 from _tracking import tracking_design
 
 import matplotlib.pyplot as plt
@@ -42,11 +42,6 @@ SEEDS = (0, 1, 2, 3)
 SAMPLES = 200
 #: The second design's feedback budget (V): 5 V of the paper's 24 V, against the default's quarter (6 V).
 SPLIT_V = 5.0
-#: Quick mode's moves, from the setpoint range's end (rad).
-def QUICK_MOVES(end: float) -> tuple[tuple[float, float], ...]:
-    return ((0.0, end), (end, 0.3 * end))
-
-
 #: Moves of at most this size (deg) count as small in the figure.
 SMALL_DEG = 20.0
 
@@ -61,7 +56,7 @@ def _row(label: str, doc: dict, seed: int, samples: int, params, quick: bool) ->
     spec = VerifySpec(samples=samples, seed=seed)
     if quick:  # verify's minimum times cost about 2 s a move: the longest move, and back part-way
         end = max(float(v) for v in doc["setpoints"])
-        spec = VerifySpec(samples=samples, seed=seed, moves=QUICK_MOVES(end))
+        spec = VerifySpec(samples=samples, seed=seed, moves=quick_moves(end))
     rep = verify(doc, spec, params=params)
     s = rep.summary
     bad = [r for r in rep.runs if not r.passed]

@@ -26,7 +26,7 @@ import re
 import time
 import tomllib
 
-from _common import ROOT, failure_criterion, grows_with, parser, progress, record, setup
+from _common import QUICK_MOVES, ROOT, failure_criterion, grows_with, parser, progress, record, setup
 
 import matplotlib.pyplot as plt
 
@@ -88,8 +88,6 @@ VARIANTS = VARIANTS + (
     ("srv02_identified", SRV02, "the SRV02 vertical link with " + _IDENTIFIED_TEXT, _IDENTIFIED),
 )
 QUICK = ("encoder_1024",)
-#: Quick mode's moves, as fractions of the setpoint range's end.
-QUICK_MOVES = ((0.0, 1.0), (1.0, 0.3))
 #: The table's columns (:func:`run_variant`'s row).
 COLUMNS = ["variant", "base", "change", "synthesize", "feedback budget [V]", "least decay rate [1/s]", "runs",
            "passed", "nominal passed", "worst settling / T_min", "worst overshoot [%]", "worst |sse| [deg]",
@@ -177,7 +175,7 @@ def run_variant(name, base, change, changes, dirs, samples, *, folder: str = "va
     spec = VerifySpec(samples=samples)
     if moves is not None:
         end = max(float(v) for v in doc["setpoints"])
-        spec = VerifySpec(samples=samples, moves=tuple((a * end, b * end) for a, b in moves), random_moves=0)
+        spec = VerifySpec(samples=samples, moves=tuple((a * end, b * end) for a, b in moves))
     try:
         rep = verify(doc, spec, params=params)
     except FjrError as exc:  # verify could not run (a minimum time it could not compute): a result too
